@@ -1,0 +1,4 @@
+# The integrated method as the chapter writes it: model Jacobians only.
+name: integrated_model
+method: integrated
+jacobian: model

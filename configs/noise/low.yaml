@@ -1,0 +1,3 @@
+# Measurement noise std 0.005 dm per coordinate.
+levels: [0.005]
+labels: [low]

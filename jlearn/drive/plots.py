@@ -1,0 +1,111 @@
+"""Figures of a driving run, like the chapter's Figs. 7-10 (matplotlib, PNG).
+
+- `trajectories`: one panel per phase, the car's path over the top-down
+  ground texture, coloured by mode (manual dashed blue, autonomous solid
+  magenta, correction dashed black), as Figs. 7-9.
+- `steering`: steering over time, the teacher's (manual), LWPR's predicted
+  and the executed command, with manual stretches shaded, as Fig. 10.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jlearn.drive.operator import AUTONOMOUS, CORRECTION, MANUAL  # noqa: E402
+
+STYLE = {
+    MANUAL: dict(color="tab:blue", ls="--", label="manual"),
+    AUTONOMOUS: dict(color="m", ls="-", label="autonomous"),
+    CORRECTION: dict(color="k", ls="--", label="correction"),
+}
+
+
+def _save(fig, path):
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _runs(mode):
+    """(start, stop, mode) of the maximal runs of equal mode."""
+    mode = np.asarray(mode)
+    cut = np.flatnonzero(np.diff(mode) != 0) + 1
+    starts = np.concatenate([[0], cut])
+    stops = np.concatenate([cut, [mode.size]])
+    return [(int(a), int(b), int(mode[a])) for a, b in zip(starts, stops)]
+
+
+def draw_path(ax, x, y, mode):
+    """Path coloured by mode; each run overlaps the next by one point (no gaps)."""
+    seen = set()
+    for a, b, m in _runs(mode):
+        st = dict(STYLE[m])
+        lab = st.pop("label")
+        ax.plot(x[a:b + 1], y[a:b + 1], lw=1.1, label=None if m in seen else lab, **st)
+        seen.add(m)
+
+
+def trajectories(cfg, res, path, seed: int = 0, stride: int = 4):
+    """One panel per phase: path of `seed` over the phase's ground, by mode."""
+    from jlearn.drive.scenario import ground_of
+
+    phases = cfg.phases
+    n = len(phases)
+    cols = min(3, n)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 4.2 * rows), squeeze=False,
+                             layout="constrained")
+    for ax, ph in zip(axes.ravel(), phases):
+        g = ground_of(cfg, ph)
+        ax.imshow(g.image[::stride, ::stride], cmap="gray", vmin=0, vmax=255,
+                  extent=g.extent, interpolation="bilinear")
+        rec = res["phases"][ph.name]
+        draw_path(ax, rec["x"][seed], rec["y"][seed], rec["mode"][seed])
+        ext = np.asarray(res["worlds"][ph.name].trk.extent, float)
+        ax.set_xlim(ext[0] - 0.3, ext[1] + 0.3)
+        ax.set_ylim(ext[2] - 0.3, ext[3] + 0.3)
+        laps = float(rec["progress"][seed, -1])
+        learn = "learning" if ph.learn else "learning off"
+        ax.set_title(f"{ph.name}: {ph.direction}, {laps:.1f} laps, {learn}", fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.legend(fontsize=7, loc="center")
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    return _save(fig, path)
+
+
+def steering(cfg, res, path, seed: int = 0, phases=None, t_max=None):
+    """Teacher, predicted and executed steering over time for `phases`
+    (default: the phases with a demonstration), manual frames shaded."""
+    if phases is None:
+        phases = [p.name for p in cfg.phases if p.demo_corners > 0] or [cfg.phases[0].name]
+    fig, axes = plt.subplots(len(phases), 1, figsize=(11, 2.8 * len(phases)), squeeze=False,
+                             layout="constrained")
+    for ax, name in zip(axes[:, 0], phases):
+        rec = res["phases"][name]
+        T = rec["mode"].shape[1]
+        t = np.arange(T) * cfg.dt
+        sel = slice(None) if t_max is None else t <= t_max
+        mode = rec["mode"][seed]
+        for a, b, m in _runs(mode):
+            if m != AUTONOMOUS:
+                ax.axvspan(t[a], t[min(b, T - 1)], color="tab:blue" if m == MANUAL else "0.6",
+                           alpha=0.12, lw=0)
+        ax.plot(t[sel], rec["u_teacher"][seed][sel], color="tab:blue", lw=0.8,
+                label="manual (teacher)")
+        pv = np.where(rec["pred_valid"][seed], rec["u_pred"][seed], np.nan)
+        ax.plot(t[sel], pv[sel], color="tab:green", lw=0.8, label="predicted")
+        ax.plot(t[sel], rec["u_exec"][seed][sel], color="tab:red", lw=0.6, ls=":",
+                label="executed")
+        ax.set_ylim(-1.1, 1.1)
+        ax.set_ylabel("steering (-1 right)")
+        ax.set_title(f"{name}: shaded blue = manual, grey = correction", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="lower right")
+    axes[-1, 0].set_xlabel("time in phase (s)")
+    return _save(fig, path)

@@ -1,0 +1,900 @@
+"""Locally Weighted Projection Regression as pure, jittable state transforms.
+
+Implements ``docs/lwpr-algorithm.md`` (Vijayakumar, D'Souza & Schaal 2005, as
+the C/MATLAB library 1.2.x computes it): one submodel per output dimension,
+incremental PLS with projection adding, distance-metric adaptation (diagonal
+or full, optionally with incremental delta-bar-delta meta learning), RF
+creation from neighbour templates, pruning, the forgetting schedule,
+prediction with cutoff and confidence, and the analytic Jacobian.
+
+Layout: fixed capacity. Every submodel holds ``max_rfs`` RF slots with an
+``active`` mask and ``max_proj`` projection columns with a per-RF count
+``n_reg``; every array of the state has the leading axes ``(n_out, max_rfs)``.
+With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
+(the reference only reads and writes their diagonals then). Masked slots and
+columns are excluded with ``jnp.where`` and contribute exactly nothing.
+
+All functions handle ONE model; batch with ``jax.vmap`` over states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "LWPRConfig",
+    "LWPRState",
+    "RFState",
+    "init",
+    "update",
+    "predict",
+    "jacobian",
+    "activations",
+    "log_activations",
+    "num_rfs",
+    "fit",
+    "save",
+    "load",
+]
+
+# Fixed constants of the reference library (doc, "Fixed constants").
+W_UPDATE = 0.001  # an RF takes part in an update only if w > this
+TEMPLATE_FRAC = 0.1  # a new RF copies its neighbour if w_max > 0.1 w_gen
+KERNELS = ("gaussian", "bisquare")
+
+
+# --------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------
+
+
+def _to_tuple(v):
+    """Scalar -> float, vector -> tuple, matrix -> tuple of tuples (hashable)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.ndim == 0:
+        return float(a)
+    if a.ndim == 1:
+        return tuple(float(e) for e in a)
+    if a.ndim == 2:
+        return tuple(tuple(float(e) for e in row) for row in a)
+    raise ValueError(f"expected a scalar, vector or matrix, got shape {a.shape}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LWPRConfig:
+    """Static LWPR configuration (hashable; pass as a static jit argument).
+
+    Every parameter of the algorithm doc with the reference's defaults, plus
+    ``n_out``, ``max_rfs`` (RF slots per output), ``max_proj`` (projection
+    slots; None -> n_in, the reference's behaviour) and ``kernel``.
+    ``init_D``/``init_alpha`` accept a scalar, a vector (diagonal) or a
+    matrix; ``norm_in``/``norm_out`` a scalar or a vector.
+    """
+
+    n_in: int
+    n_out: int = 1
+    max_rfs: int = 128
+    norm_in: float | tuple = 1.0
+    norm_out: float | tuple = 1.0
+    init_D: float | tuple = 25.0
+    init_alpha: float | tuple = 50.0
+    diag_only: bool = True
+    update_D: bool = True
+    meta: bool = False
+    meta_rate: float = 250.0
+    penalty: float = 1e-6
+    w_gen: float = 0.1
+    w_prune: float = 1.0
+    init_lambda: float = 0.999
+    final_lambda: float = 0.99999
+    tau_lambda: float = 0.9999
+    init_S2: float = 1e-10
+    add_threshold: float = 0.5
+    kernel: str = "gaussian"
+    max_proj: int | None = None
+
+    def __post_init__(self):
+        def bad(field, value, why):
+            raise ValueError(f"LWPRConfig.{field}={value!r}: {why}")
+
+        for f in ("n_in", "n_out", "max_rfs"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                bad(f, v, "must be an int")
+            if v < 1:
+                bad(f, v, "must be >= 1")
+            object.__setattr__(self, f, int(v))
+        n = self.n_in
+        for f in ("diag_only", "update_D", "meta"):
+            v = getattr(self, f)
+            if not isinstance(v, (bool, np.bool_)):
+                bad(f, v, "must be a bool")
+            object.__setattr__(self, f, bool(v))
+        if self.kernel not in KERNELS:
+            bad("kernel", self.kernel, f"must be one of {KERNELS}")
+        mp = self.max_proj
+        if mp is not None:
+            if isinstance(mp, bool) or not isinstance(mp, (int, np.integer)):
+                bad("max_proj", mp, "must be an int or None")
+            lo = min(2, n)
+            if not lo <= mp <= n:
+                bad("max_proj", mp, f"must lie in [{lo}, n_in={n}]")
+            object.__setattr__(self, "max_proj", int(mp))
+        # Scalar parameters.
+        for f in ("meta_rate", "penalty", "w_gen", "w_prune", "init_lambda",
+                  "final_lambda", "tau_lambda", "init_S2", "add_threshold"):
+            v = getattr(self, f)
+            try:
+                fv = float(v)
+            except (TypeError, ValueError):
+                bad(f, v, "must be a real number")
+            if not np.isfinite(fv):
+                bad(f, v, "must be finite")
+            object.__setattr__(self, f, fv)
+        if not 0.0 < self.w_gen < 1.0:
+            bad("w_gen", self.w_gen, "must lie in (0, 1)")
+        if not self.w_prune > 0.0:
+            bad("w_prune", self.w_prune, "must be > 0 (>= 1 disables pruning)")
+        for f in ("init_lambda", "final_lambda"):
+            if not 0.0 < getattr(self, f) <= 1.0:
+                bad(f, getattr(self, f), "must lie in (0, 1]")
+        if not 0.0 <= self.tau_lambda <= 1.0:
+            bad("tau_lambda", self.tau_lambda, "must lie in [0, 1]")
+        for f in ("meta_rate", "penalty"):
+            if getattr(self, f) < 0.0:
+                bad(f, getattr(self, f), "must be >= 0")
+        for f in ("init_S2", "add_threshold"):
+            if not getattr(self, f) > 0.0:
+                bad(f, getattr(self, f), "must be > 0")
+        # Array-valued parameters, stored as nested tuples.
+        for f, size in (("norm_in", n), ("norm_out", self.n_out)):
+            v = getattr(self, f)
+            try:
+                a = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                bad(f, v, "must be a scalar or a vector of numbers")
+            if a.ndim > 1 or (a.ndim == 1 and a.shape[0] != size):
+                bad(f, v, f"must be a scalar or a vector of length {size}")
+            if not np.all(np.isfinite(a)) or not np.all(a > 0):
+                bad(f, v, "entries must be finite and > 0")
+            object.__setattr__(self, f, _to_tuple(a))
+        for f in ("init_D", "init_alpha"):
+            v = getattr(self, f)
+            try:
+                a = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                bad(f, v, "must be a scalar, vector or matrix of numbers")
+            if not (a.ndim == 0 or a.shape == (n,) or a.shape == (n, n)):
+                bad(f, v, f"must be a scalar, a vector ({n},) or a matrix ({n}, {n})")
+            if not np.all(np.isfinite(a)):
+                bad(f, v, "entries must be finite")
+            object.__setattr__(self, f, _to_tuple(a))
+        D = self.init_D_matrix()
+        if not np.allclose(D, D.T, rtol=1e-12, atol=0.0):
+            bad("init_D", self.init_D, "must be symmetric")
+        try:
+            np.linalg.cholesky(D)
+        except np.linalg.LinAlgError:
+            bad("init_D", self.init_D, "must be positive definite")
+        if self.diag_only and np.any(D != np.diag(np.diag(D))):
+            bad("init_D", self.init_D, "must be diagonal when diag_only=True")
+        A = self.init_alpha_matrix()
+        if not np.all(A > 0):
+            bad("init_alpha", self.init_alpha, "entries must be > 0")
+
+    # Derived values (NumPy, float64) ---------------------------------------
+    @property
+    def n_proj(self) -> int:
+        """Projection slots per RF (max_proj, default n_in)."""
+        return self.n_in if self.max_proj is None else self.max_proj
+
+    @property
+    def init_n_reg(self) -> int:
+        """Projections of a fresh RF: 2 if N > 1 else 1 (doc, constants)."""
+        return 2 if self.n_in > 1 else 1
+
+    def _mat(self, v) -> np.ndarray:
+        a = np.asarray(v, dtype=np.float64)
+        n = self.n_in
+        if a.ndim == 0:
+            return a * np.eye(n)
+        if a.ndim == 1:
+            return np.diag(a)
+        return a.copy()
+
+    def init_D_matrix(self) -> np.ndarray:
+        return self._mat(self.init_D)
+
+    def init_alpha_matrix(self) -> np.ndarray:
+        a = np.asarray(self.init_alpha, dtype=np.float64)
+        if a.ndim == 0:
+            return np.full((self.n_in, self.n_in), float(a))
+        if a.ndim == 1:
+            # A vector sets the diagonal; off-diagonal rates take its mean.
+            m = np.full((self.n_in, self.n_in), float(np.mean(a)))
+            np.fill_diagonal(m, a)
+            return m
+        return a.copy()
+
+    def init_M_matrix(self) -> np.ndarray:
+        """Upper-triangular M with M^T M = init_D (M = chol(init_D))."""
+        return np.linalg.cholesky(self.init_D_matrix()).T.copy()
+
+    def norm_in_vector(self) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.norm_in, np.float64), (self.n_in,)).copy()
+
+    def norm_out_vector(self) -> np.ndarray:
+        return np.broadcast_to(np.asarray(self.norm_out, np.float64), (self.n_out,)).copy()
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self))
+
+    @classmethod
+    def from_json(cls, s: str) -> "LWPRConfig":
+        return cls(**json.loads(s))
+
+
+# --------------------------------------------------------------------------
+# State
+# --------------------------------------------------------------------------
+
+
+class RFState(NamedTuple):
+    """All RF slots; leading axes (n_out, max_rfs). Metric arrays are
+    (.., N, N) for the full metric, (.., N) with diag_only; projection
+    arrays (.., R, N) / (.., R) with R = max_proj. Names follow the doc."""
+
+    active: jax.Array  # bool: slot holds an RF
+    trustworthy: jax.Array  # bool: n_data_0 > 2N was reached
+    n_reg: jax.Array  # int32: projections in use
+    c: jax.Array  # centre (normalised input units)
+    M: jax.Array  # Cholesky factor of D (upper triangular)
+    D: jax.Array  # distance metric D = M^T M
+    alpha: jax.Array  # learning rates of M
+    b: jax.Array  # log(alpha) (meta)
+    h: jax.Array  # IDBD memory trace (meta)
+    x0: jax.Array  # weighted input mean
+    var_x: jax.Array  # weighted input variance
+    beta0: jax.Array  # weighted output mean
+    U: jax.Array  # projection directions
+    P: jax.Array  # input regression (deflation) vectors
+    SXresYres: jax.Array
+    SSXres: jax.Array
+    SSs2: jax.Array
+    SSYres: jax.Array
+    beta: jax.Array  # PLS regression coefficients
+    H: jax.Array
+    rr: jax.Array  # the doc's r_r (distance-metric memory)
+    sum_w: jax.Array
+    sum_e_cv2: jax.Array
+    n_data: jax.Array
+    lam: jax.Array  # forgetting factors lambda_r
+    s: jax.Array  # projections of the last update (new U, P)
+    sum_e2: jax.Array
+    SSp: jax.Array
+
+
+class LWPRState(NamedTuple):
+    """One LWPR model: the RF slots plus counters."""
+
+    rfs: RFState
+    n_overflow: jax.Array  # (n_out,) RFs not created: capacity full
+    n_proj_overflow: jax.Array  # (n_out,) projection adds refused by max_proj
+    n_pruned: jax.Array  # (n_out,) RFs removed by pruning
+    n_skipped: jax.Array  # () non-finite samples ignored
+    n_updates: jax.Array  # () samples learned
+
+
+def _fdtype():
+    """Float dtype of the current precision mode (follows jax_enable_x64)."""
+    return jnp.asarray(0.0).dtype
+
+
+def _metric_init(cfg: LWPRConfig, dt):
+    """init M, D, alpha in the state layout (vectors with diag_only)."""
+    M = cfg.init_M_matrix()
+    D = cfg.init_D_matrix()
+    A = cfg.init_alpha_matrix()
+    if cfg.diag_only:
+        M, D, A = np.diag(M).copy(), np.diag(D).copy(), np.diag(A).copy()
+    return (jnp.asarray(M, dt), jnp.asarray(D, dt), jnp.asarray(A, dt))
+
+
+def _blank_rf(cfg: LWPRConfig, dt) -> RFState:
+    """A fresh RF (doc, "A new RF") centred at 0, inactive, for one slot."""
+    n, R = cfg.n_in, cfg.n_proj
+    M, D, A = _metric_init(cfg, dt)
+    zN = jnp.zeros((n,), dt)
+    zR = jnp.zeros((R,), dt)
+    zRN = jnp.zeros((R, n), dt)
+    eye = jnp.eye(R, n, dtype=dt)
+    return RFState(
+        active=jnp.asarray(False),
+        trustworthy=jnp.asarray(False),
+        n_reg=jnp.asarray(cfg.init_n_reg, jnp.int32),
+        c=zN,
+        M=M,
+        D=D,
+        alpha=A,
+        b=jnp.log(A + 1e-10),
+        h=jnp.zeros_like(A),
+        x0=zN,
+        var_x=zN,
+        beta0=jnp.asarray(0.0, dt),
+        U=eye,
+        P=eye,
+        SXresYres=zRN,
+        SSXres=zRN,
+        SSs2=jnp.full((R,), cfg.init_S2, dt),
+        SSYres=zR,
+        beta=zR,
+        H=zR,
+        rr=zR,
+        sum_w=jnp.full((R,), 1e-10, dt),
+        sum_e_cv2=zR,
+        n_data=jnp.full((R,), 1e-10, dt),
+        lam=jnp.full((R,), cfg.init_lambda, dt),
+        s=zR,
+        sum_e2=jnp.asarray(0.0, dt),
+        SSp=jnp.asarray(0.0, dt),
+    )
+
+
+def init(cfg: LWPRConfig) -> LWPRState:
+    """An empty model: every slot inactive, counters zero."""
+    dt = _fdtype()
+    blank = _blank_rf(cfg, dt)
+    K, O = cfg.max_rfs, cfg.n_out
+    rfs = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (O, K) + a.shape).copy(), blank
+    )
+    zi = jnp.zeros((O,), jnp.int32)
+    return LWPRState(rfs, zi, zi, zi, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+
+
+def num_rfs(state: LWPRState) -> jax.Array:
+    """(n_out,) number of active RFs per output."""
+    return jnp.sum(state.rfs.active, axis=-1).astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------
+# Kernel and projection helpers (one submodel, vectorised over K slots)
+# --------------------------------------------------------------------------
+
+
+def _quad(cfg, D, dx):
+    """q = dx^T D dx per RF (doc, update step 2)."""
+    if cfg.diag_only:
+        return jnp.sum(D * dx * dx, axis=-1)
+    return jnp.einsum("ki,kij,kj->k", dx, D, dx)
+
+
+def _kernel(cfg, q):
+    """w(q): gaussian exp(-q/2); bisquare (1-q/4)^2 for q < 2 else 0 (doc)."""
+    if cfg.kernel == "gaussian":
+        return jnp.exp(-0.5 * q)
+    return jnp.where(q < 2.0, jnp.square(1.0 - 0.25 * q), 0.0)
+
+
+def _log_kernel(cfg, q):
+    """log w(q) computed from q (finite far from the centre for gaussian)."""
+    if cfg.kernel == "gaussian":
+        return -0.5 * q
+    safe = jnp.where(q < 2.0, q, 0.0)
+    return jnp.where(q < 2.0, 2.0 * jnp.log1p(-0.25 * safe), -jnp.inf)
+
+
+def _kernel_derivs(cfg, w):
+    """dw/dq and d2w/dq2 as functions of w (doc, distance-metric update)."""
+    if cfg.kernel == "gaussian":
+        return -0.5 * w, 0.25 * w
+    return -0.5 * jnp.sqrt(w), jnp.where(w > 0.0, 0.125, 0.0)
+
+
+def _unroll(cfg):
+    return True if cfg.n_proj <= 8 else 1
+
+
+def _project(cfg, U, P, z, rmask):
+    """Sequential PLS projection: s_r = U_r . z_r, z_{r+1} = z_r - P_r s_r.
+
+    U, P: (K, R, N); z: (K, N); rmask (K, R). Returns s (K, R) (0 in unused
+    columns) and xres (K, R, N), the z_r of each stage."""
+
+    def step(zr, inp):
+        u, p, m = inp
+        sr = jnp.where(m, jnp.sum(u * zr, axis=-1), 0.0)
+        return zr - p * sr[:, None], (sr, zr)
+
+    _, (s, xres) = jax.lax.scan(
+        step, z, (jnp.swapaxes(U, 0, 1), jnp.swapaxes(P, 0, 1), rmask.T),
+        unroll=_unroll(cfg),
+    )
+    return s.T, jnp.swapaxes(xres, 0, 1)
+
+
+def _pick(a, idx):
+    """a[k, idx[k]] for a (K, R), by a one-hot sum (no gather)."""
+    R = a.shape[-1]
+    oh = jnp.arange(R)[None, :] == idx[:, None]
+    return jnp.sum(jnp.where(oh, a, 0.0), axis=-1)
+
+
+def _n_eff(cfg, rf):
+    """R' = R if n_data_R > 2N else R - 1 (doc, step 3b)."""
+    nd_R = _pick(rf.n_data, rf.n_reg - 1)
+    return jnp.where(nd_R > 2 * cfg.n_in, rf.n_reg, rf.n_reg - 1)
+
+
+# --------------------------------------------------------------------------
+# Update of one submodel
+# --------------------------------------------------------------------------
+
+
+def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_star,
+                   rmask):
+    """Distance-metric update (doc, "Distance-metric update", step 3d), all K.
+
+    Returns (M, D, alpha, b, h, H, rr, ok0); the caller keeps the old values
+    where ok0 (derivOk_0) or the RF's participation is false."""
+    n = cfg.n_in
+    g = cfg.penalty / n
+    lam0 = rf.lam[:, :1]
+    nR = rf.n_reg
+    derivok = rmask & (rf.n_data * (1.0 - lam0) > 0.1)
+    ok0 = derivok[:, 0]
+    Ps = jnp.where(derivok, s / SSs2, 0.0)
+    h_lev = w * jnp.sum(Ps * s, axis=-1)
+    W = sum_w[:, 0]
+    nd_R = _pick(rf.n_data, nR - 1)
+    e_idx = jnp.where((nR > 1) & (nd_R <= 2 * n), nR - 2, nR - 1)
+    E = _pick(sum_e_cv2, e_idx)
+    T = jnp.minimum(1.0, (sum_e2 / (E + 1e-10)) ** 4)
+    Pse = e[:, None] * Ps
+    ecs2 = e_cv_star * e_cv_star
+    dJ1dw = (-E / W + ecs2 - jnp.sum(2.0 * Pse * rf.H + 2.0 * Ps * Ps * rf.rr, axis=-1)) / W
+    dwdq, d2wdq2 = _kernel_derivs(cfg, w)
+    M, D = rf.M, rf.D
+    wW = w / W
+    if cfg.diag_only:
+        dx2 = dx * dx
+        dqdM = 2.0 * M * dx2
+        dJ2dM = 4.0 * g * D * M
+        ex = lambda a: a[:, None]  # noqa: E731
+        tri = None
+    else:
+        tri = jnp.triu(jnp.ones((n, n), dtype=bool))
+        Mdx = jnp.einsum("kij,kj->ki", M, dx)
+        dqdM = jnp.where(tri, 2.0 * Mdx[:, :, None] * dx[:, None, :], 0.0)
+        dJ2dM = 4.0 * g * jnp.einsum("kni,kim->knm", M, D)
+        ex = lambda a: a[:, None, None]  # noqa: E731
+    dwdM = ex(dwdq) * dqdM
+    dJdM = ex(wW) * dJ2dM + dwdM * ex(dJ1dw)
+    alpha, b, hm = rf.alpha, rf.b, rf.h
+    Tx = ex(T)
+    if cfg.meta:
+        sPse = jnp.sum(s * Pse, axis=-1, keepdims=True)
+        d2J1dw2 = (
+            2.0 * (e * e * h_lev / w - ecs2 / W)
+            + E / (W * W)
+            + jnp.sum(4.0 * (Pse / W[:, None] + Ps * sPse) * rf.H, axis=-1)
+        ) / W
+        if cfg.diag_only:
+            d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * dx2
+            d2J2dM2 = 4.0 * g * (D + 2.0 * M * M)
+        else:
+            d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * (dx * dx)[:, None, :]
+            Dmm = jnp.diagonal(D, axis1=1, axis2=2)
+            rowsq = jnp.sum(jnp.where(tri, M * M, 0.0), axis=-1)
+            d2J2dM2 = 4.0 * g * (Dmm[:, None, :] + rowsq[:, :, None] + M * M)
+        d2JdM2 = ex(wW) * d2J2dM2 + d2wdM2 * ex(dJ1dw) + dwdM * dwdM * ex(d2J1dw2)
+        aux = jnp.clip(cfg.meta_rate * Tx * dJdM * hm, -0.1, 0.1)
+        b = jnp.clip(b - aux, -10.0, 10.0)
+        alpha = jnp.exp(b)
+        hm = hm * jnp.maximum(0.0, 1.0 - alpha * d2JdM2 * Tx) - alpha * Tx * dJdM
+    dM = alpha * Tx * dJdM
+    if cfg.diag_only:
+        maxM = jnp.max(jnp.abs(M), axis=-1)
+        big = dM > 0.1 * ex(maxM)
+        upd = ~big
+    else:
+        maxM = jnp.max(jnp.abs(jnp.where(tri, M, 0.0)), axis=(-2, -1))
+        big = (dM > 0.1 * ex(maxM)) & tri
+        upd = (~big) & tri
+        # Entries below the diagonal are not parameters: keep them as they were.
+        alpha = jnp.where(tri, alpha, rf.alpha)
+        b = jnp.where(tri, b, rf.b)
+        hm = jnp.where(tri, hm, rf.h)
+    alpha = jnp.where(big, 0.5 * alpha, alpha)
+    M = jnp.where(upd, M - dM, M)
+    if cfg.diag_only:
+        D = M * M
+    else:
+        D = jnp.einsum("kin,kim->knm", M, M)
+    one_h = 1.0 - h_lev
+    H = jnp.where(derivok, rf.lam * rf.H + (w / one_h * e_cv_star * T)[:, None] * s, rf.H)
+    rr = jnp.where(
+        derivok, rf.lam * rf.rr + (w * w * ecs2 / one_h * T)[:, None] * s * s, rf.rr
+    )
+    return M, D, alpha, b, hm, H, rr, ok0
+
+
+def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
+    """One sample for one submodel (doc, "update(x, y) for one submodel").
+
+    rf: RFState with leading axis K. Returns (rf, num, den, overflow,
+    proj_overflow, pruned): num/den are sum w (yhat+beta0) and sum w over the
+    trustworthy updated RFs (doc, step 3c)."""
+    n, K, R = cfg.n_in, cfg.max_rfs, cfg.n_proj
+    ks = jnp.arange(K)
+    rs = jnp.arange(R)
+
+    # Step 2: activations and the two most active RFs.
+    dx = xn[None, :] - rf.c
+    q = _quad(cfg, rf.D, dx)
+    w = jnp.where(rf.active, _kernel(cfg, q), 0.0)
+    i1 = jnp.argmax(w)
+    w1 = w[i1]
+    w_rest = jnp.where(ks == i1, -1.0, w)
+    i2 = jnp.argmax(w_rest)
+    w2 = jnp.maximum(w_rest[i2], 0.0)
+    part = rf.active & (w > W_UPDATE)  # RFs updated by this sample
+
+    # Step 3a: weighted means with S = lambda_0 sum_w_0 (old values).
+    S = rf.lam[:, 0] * rf.sum_w[:, 0]
+    Sw = S + w
+    x0 = (S[:, None] * rf.x0 + w[:, None] * xn) / Sw[:, None]
+    var_x = (S[:, None] * rf.var_x + w[:, None] * jnp.square(xn - x0)) / Sw[:, None]
+    beta0 = (S * rf.beta0 + w * yn) / Sw
+    z = xn[None, :] - x0
+    t = yn - beta0
+
+    # Step 3b: incremental PLS.
+    rmask = rs[None, :] < rf.n_reg[:, None]
+    s_old, xres = _project(cfg, rf.U, rf.P, z, rmask)
+    e_cv = t[:, None] - jnp.cumsum(jnp.where(rmask, rf.beta * s_old, 0.0), axis=-1)
+    ytar = jnp.concatenate([t[:, None], e_cv[:, :-1]], axis=-1)
+    lam = rf.lam
+    wc = w[:, None]
+    sum_w = jnp.where(rmask, lam * rf.sum_w + wc, rf.sum_w)
+    lam_slow = 0.9 + 0.1 * lam
+    SXY = lam_slow[..., None] * rf.SXresYres + (wc * ytar)[..., None] * xres
+    nrm2 = jnp.sum(SXY * SXY, axis=-1)
+    okn = nrm2 > 1e-24
+    U = jnp.where(okn[..., None], SXY * jax.lax.rsqrt(jnp.where(okn, nrm2, 1.0))[..., None],
+                  rf.U)
+    SSs2 = lam * rf.SSs2 + wc * s_old * s_old
+    SSYres = lam * rf.SSYres + wc * ytar * s_old
+    SSXres = lam[..., None] * rf.SSXres + (wc * s_old)[..., None] * xres
+    beta = SSYres / SSs2
+    P = SSXres / SSs2[..., None]
+    m3 = rmask[..., None]
+    SXY = jnp.where(m3, SXY, rf.SXresYres)
+    U = jnp.where(m3, U, rf.U)
+    SSXres = jnp.where(m3, SSXres, rf.SSXres)
+    P = jnp.where(m3, P, rf.P)
+    SSs2 = jnp.where(rmask, SSs2, rf.SSs2)
+    SSYres = jnp.where(rmask, SSYres, rf.SSYres)
+    beta = jnp.where(rmask, beta, rf.beta)
+    lam_R = _pick(lam, rf.n_reg - 1)
+    SSp = lam_R * rf.SSp + jnp.sum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0),
+                                   axis=-1)
+    s_new, _ = _project(cfg, U, P, z, rmask)
+    n_eff = _n_eff(cfg, rf)  # uses the old n_data (before step f)
+    yhat = jnp.sum(jnp.where(rs[None, :] < n_eff[:, None], beta * s_new, 0.0), axis=-1)
+    e = t - yhat
+    e_cv_star = jnp.where(n_eff > 0, _pick(e_cv, n_eff - 1), t)
+    err_ok = rf.n_data[:, 0] * (1.0 - rf.lam[:, 0]) > 0.1
+    sum_e2 = jnp.where(err_ok, lam_R * rf.sum_e2 + w * e * e, rf.sum_e2)
+    sum_e_cv2 = jnp.where(err_ok[:, None] & rmask, lam * rf.sum_e_cv2 + wc * e_cv * e_cv,
+                          rf.sum_e_cv2)
+    trust = rf.trustworthy | (rf.n_data[:, 0] > 2 * n)
+
+    # Step 3c: contribution to the returned prediction.
+    contrib = part & trust
+    num = jnp.sum(jnp.where(contrib, w * (yhat + beta0), 0.0))
+    den = jnp.sum(jnp.where(contrib, w, 0.0))
+
+    # Step 3d: distance metric.
+    M, D, alpha, b, hm, H, rr = rf.M, rf.D, rf.alpha, rf.b, rf.h, rf.H, rf.rr
+    if cfg.update_D:
+        Mn, Dn, An, bn, hn, Hn, rrn, ok0 = _metric_update(
+            cfg, rf, w, dx, s_new, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_star, rmask)
+        sel = ok0.reshape((K,) + (1,) * (M.ndim - 1))
+        M = jnp.where(sel, Mn, M)
+        D = jnp.where(sel, Dn, D)
+        alpha = jnp.where(sel, An, alpha)
+        b = jnp.where(sel, bn, b)
+        hm = jnp.where(sel, hn, hm)
+        H = jnp.where(ok0[:, None], Hn, H)
+        rr = jnp.where(ok0[:, None], rrn, rr)
+
+    # Step 3e: projection adding (only if R < N; capped by max_proj).
+    nR = rf.n_reg
+    mse = sum_e_cv2 / sum_w + 1e-10
+    mse_R = _pick(mse, nR - 1)
+    mse_R1 = _pick(mse, jnp.maximum(nR - 2, 0))
+    nd_R = _pick(rf.n_data, nR - 1)
+    want = (
+        part & (nR < n) & (nR >= 2)
+        & (mse_R < cfg.add_threshold * mse_R1)
+        & (nd_R > 0.99 * rf.n_data[:, 0])
+        & (nd_R * (1.0 - lam_R) > 0.5)
+    )
+    add = want & (nR < R)
+    proj_overflow = jnp.sum(want & ~add).astype(jnp.int32)
+    newcol = add[:, None] & (rs[None, :] == nR[:, None])
+    nc3 = newcol[..., None]
+    eyeRN = blank.U
+    U = jnp.where(nc3, eyeRN, U)
+    P = jnp.where(nc3, eyeRN, P)
+    SXY = jnp.where(nc3, 0.0, SXY)
+    SSXres = jnp.where(nc3, 0.0, SSXres)
+    SSs2 = jnp.where(newcol, cfg.init_S2, SSs2)
+    sum_w = jnp.where(newcol, 1e-10, sum_w)
+    lam = jnp.where(newcol, cfg.init_lambda, lam)
+    n_data = jnp.where(newcol, 0.0, rf.n_data)
+    SSYres = jnp.where(newcol, 0.0, SSYres)
+    beta = jnp.where(newcol, 0.0, beta)
+    H = jnp.where(newcol, 0.0, H)
+    rr = jnp.where(newcol, 0.0, rr)
+    sum_e_cv2 = jnp.where(newcol, 0.0, sum_e_cv2)
+    s_keep = jnp.where(newcol, 0.0, s_new)
+    SSp = jnp.where(add, 0.0, SSp)
+    n_reg = nR + add.astype(nR.dtype)
+
+    # Step 3f: data counts and forgetting schedule of every projection
+    # (including one added in 3e).
+    rmask2 = rs[None, :] < n_reg[:, None]
+    n_data = jnp.where(rmask2, lam * n_data + 1.0, n_data)
+    lam = jnp.where(rmask2, cfg.tau_lambda * lam + cfg.final_lambda * (1.0 - cfg.tau_lambda),
+                    lam)
+
+    new = RFState(
+        active=rf.active, trustworthy=trust, n_reg=n_reg, c=rf.c, M=M, D=D, alpha=alpha,
+        b=b, h=hm, x0=x0, var_x=var_x, beta0=beta0, U=U, P=P, SXresYres=SXY,
+        SSXres=SSXres, SSs2=SSs2, SSYres=SSYres, beta=beta, H=H, rr=rr, sum_w=sum_w,
+        sum_e_cv2=sum_e_cv2, n_data=n_data, lam=lam, s=s_keep, sum_e2=sum_e2, SSp=SSp,
+    )
+
+    def keep_part(a_new, a_old):
+        return jnp.where(part.reshape((K,) + (1,) * (a_new.ndim - 1)), a_new, a_old)
+
+    rf2 = jax.tree_util.tree_map(keep_part, new, rf)
+
+    # Step 4: add an RF, or prune.
+    need = w1 <= cfg.w_gen
+    free = ~rf.active
+    has_free = jnp.any(free)
+    slot = jnp.argmax(free)
+    do_add = need & has_free
+    overflow = (need & ~has_free).astype(jnp.int32)
+    tmpl = (w1 > TEMPLATE_FRAC * cfg.w_gen) & rf2.trustworthy[i1]
+    Mi, Di, Ai = rf2.M[i1], rf2.D[i1], rf2.alpha[i1]
+    fresh = blank._replace(
+        active=jnp.asarray(True),
+        c=xn,
+        M=jnp.where(tmpl, Mi, blank.M),
+        D=jnp.where(tmpl, Di, blank.D),
+        alpha=jnp.where(tmpl, Ai, blank.alpha),
+        b=jnp.log(jnp.where(tmpl, Ai, blank.alpha) + 1e-10),
+        beta0=jnp.where(tmpl, rf2.beta0[i1], yn),
+        n_reg=jnp.where(tmpl, rf2.n_reg[i1], blank.n_reg),
+    )
+    at_slot = do_add & (ks == slot)
+
+    def put(a, v):
+        return jnp.where(at_slot.reshape((K,) + (1,) * (a.ndim - 1)), v[None], a)
+
+    rf3 = jax.tree_util.tree_map(put, rf2, fresh)
+    tr = rf2.D if cfg.diag_only else jnp.diagonal(rf2.D, axis1=1, axis2=2)
+    tr = jnp.sum(tr, axis=-1)
+    prune = (~need) & (w2 > cfg.w_prune)
+    # Remove the narrower of the two (larger trace(D)), as the doc chooses.
+    victim = jnp.where(tr[i1] > tr[i2], i1, i2)
+    active = jnp.where(prune & (ks == victim), False, rf3.active)
+    rf3 = rf3._replace(active=active)
+    return rf3, num, den, overflow, proj_overflow, prune.astype(jnp.int32)
+
+
+def _consts(cfg):
+    dt = _fdtype()
+    return (jnp.asarray(cfg.norm_in_vector(), dt), jnp.asarray(cfg.norm_out_vector(), dt))
+
+
+def update(cfg: LWPRConfig, state: LWPRState, x, y):
+    """Learn one sample (x (n_in,), y (n_out,)); returns (state, y_pred).
+
+    y_pred is the prediction made during the update by the trustworthy
+    participating RFs (doc, step 3c), in output units; 0 where none. A
+    sample with a non-finite entry leaves the model untouched, is counted in
+    ``n_skipped`` and returns y_pred = 0."""
+    dt = _fdtype()
+    x = jnp.asarray(x, dt).reshape((cfg.n_in,))
+    y = jnp.asarray(y, dt).reshape((cfg.n_out,))
+    norm_in, norm_out = _consts(cfg)
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    xn = jnp.where(finite, x, 0.0) / norm_in
+    yn = jnp.where(finite, y, 0.0) / norm_out
+    blank = _blank_rf(cfg, dt)
+    rfs, num, den, ovf, povf, pr = jax.vmap(functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0))(
+        state.rfs, blank, xn, yn)
+    y_pred = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0) * norm_out
+    new = LWPRState(
+        rfs=rfs,
+        n_overflow=state.n_overflow + ovf,
+        n_proj_overflow=state.n_proj_overflow + povf,
+        n_pruned=state.n_pruned + pr,
+        n_skipped=state.n_skipped,
+        n_updates=state.n_updates + 1,
+    )
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, state)
+    new = new._replace(n_skipped=state.n_skipped + (~finite).astype(jnp.int32))
+    return new, jnp.where(finite, y_pred, 0.0)
+
+
+def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
+    """Learn a stream of samples X (T, n_in), Y (T, n_out) in order (lax.scan)."""
+
+    def step(st, xy):
+        st, _ = update(cfg, st, xy[0], xy[1])
+        return st, None
+
+    dt = _fdtype()
+    X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))
+    Y = jnp.asarray(Y, dt).reshape((-1, cfg.n_out))
+    state, _ = jax.lax.scan(step, state, (X, Y))
+    return state
+
+
+# --------------------------------------------------------------------------
+# Prediction, Jacobian, activations
+# --------------------------------------------------------------------------
+
+
+def _local_sub(cfg, rf, xn, cutoff):
+    """Per-RF quantities for prediction in one submodel (doc, "Prediction")."""
+    R = cfg.n_proj
+    rs = jnp.arange(R)
+    dx = xn[None, :] - rf.c
+    q = _quad(cfg, rf.D, dx)
+    w = _kernel(cfg, q)
+    mask = rf.active & rf.trustworthy & (w > cutoff)
+    rmask = rs[None, :] < rf.n_reg[:, None]
+    s, _ = _project(cfg, rf.U, rf.P, xn[None, :] - rf.x0, rmask)
+    n_eff = _n_eff(cfg, rf)
+    emask = rs[None, :] < n_eff[:, None]
+    yloc = rf.beta0 + jnp.sum(jnp.where(emask, rf.beta * s, 0.0), axis=-1)
+    return dx, w, mask, s, n_eff, emask, yloc
+
+
+def _predict_sub(cfg, rf, xn, cutoff):
+    dx, w, mask, s, n_eff, emask, yloc = _local_sub(cfg, rf, xn, cutoff)
+    sw = jnp.sum(jnp.where(mask, w, 0.0))
+    swy = jnp.sum(jnp.where(mask, w * yloc, 0.0))
+    any_ = sw > 0
+    sw_safe = jnp.where(any_, sw, 1.0)
+    y = jnp.where(any_, swy / sw_safe, 0.0)
+    idx = jnp.maximum(n_eff - 1, 0)
+    lev = jnp.sum(jnp.where(emask, s * s / rf.SSs2, 0.0), axis=-1)
+    sig2 = _pick(rf.sum_e_cv2, idx) / (_pick(rf.sum_w, idx) - rf.SSp) * (1.0 + w * lev)
+    var = (jnp.sum(jnp.where(mask, w * sig2, 0.0))
+           + jnp.sum(jnp.where(mask, w * yloc * yloc, 0.0)) - swy * y)
+    conf = jnp.where(any_, jnp.sqrt(jnp.abs(var)) / sw_safe, 1e20)
+    return y, conf
+
+
+def predict(cfg: LWPRConfig, state: LWPRState, x, cutoff=0.001):
+    """Prediction y (n_out,) and confidence bound conf (n_out,) at x.
+
+    Over trustworthy RFs with w > cutoff; y = 0 and conf = 1e20 for an
+    output with no such RF (doc, "Prediction")."""
+    dt = _fdtype()
+    norm_in, norm_out = _consts(cfg)
+    xn = jnp.asarray(x, dt).reshape((cfg.n_in,)) / norm_in
+    y, conf = jax.vmap(functools.partial(_predict_sub, cfg), in_axes=(0, None, None))(
+        state.rfs, xn, cutoff)
+    return y * norm_out, jnp.where(conf < 1e20, conf * norm_out, conf)
+
+
+def _slope(cfg, rf, emask):
+    """d yhat_k / d xn of each local model: sum_{r<=R'} beta_r G_r u_r, by the
+    reverse recursion g_r = g_{r+1} + (beta_r - p_r . g_{r+1}) u_r."""
+    beta = jnp.where(emask, rf.beta, 0.0)
+
+    def step(g, inp):
+        u, p, bt = inp
+        a = bt - jnp.sum(p * g, axis=-1)
+        return g + a[:, None] * u, None
+
+    g0 = jnp.zeros(rf.c.shape, rf.c.dtype)
+    g, _ = jax.lax.scan(
+        step, g0, (jnp.swapaxes(rf.U, 0, 1), jnp.swapaxes(rf.P, 0, 1), beta.T),
+        reverse=True, unroll=_unroll(cfg))
+    return g
+
+
+def _jacobian_sub(cfg, rf, xn, cutoff):
+    dx, w, mask, s, n_eff, emask, yloc = _local_sub(cfg, rf, xn, cutoff)
+    wm = jnp.where(mask, w, 0.0)
+    sw = jnp.sum(wm)
+    any_ = sw > 0
+    sw_safe = jnp.where(any_, sw, 1.0)
+    y = jnp.where(any_, jnp.sum(wm * yloc) / sw_safe, 0.0)
+    q = _quad(cfg, rf.D, dx)
+    dwdq, _ = _kernel_derivs(cfg, _kernel(cfg, q))
+    Ddx = rf.D * dx if cfg.diag_only else jnp.einsum("kij,kj->ki", rf.D, dx)
+    dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
+    slope = _slope(cfg, rf, emask)
+    num = jnp.sum(yloc[:, None] * dwdx + wm[:, None] * jnp.where(mask[:, None], slope, 0.0),
+                  axis=0)
+    dy = jnp.where(any_, (num - y * jnp.sum(dwdx, axis=0)) / sw_safe, 0.0)
+    return y, dy
+
+
+def jacobian(cfg: LWPRConfig, state: LWPRState, x, cutoff=0.001):
+    """Prediction y (n_out,) and analytic Jacobian J = dy/dx (n_out, n_in) in
+    un-normalised units (doc, "Jacobian dy/dx")."""
+    dt = _fdtype()
+    norm_in, norm_out = _consts(cfg)
+    xn = jnp.asarray(x, dt).reshape((cfg.n_in,)) / norm_in
+    y, dy = jax.vmap(functools.partial(_jacobian_sub, cfg), in_axes=(0, None, None))(
+        state.rfs, xn, cutoff)
+    return y * norm_out, dy * norm_out[:, None] / norm_in[None, :]
+
+
+def _q_all(cfg, state, x):
+    dt = _fdtype()
+    norm_in, _ = _consts(cfg)
+    xn = jnp.asarray(x, dt).reshape((cfg.n_in,)) / norm_in
+    return jax.vmap(lambda rf: _quad(cfg, rf.D, xn[None, :] - rf.c))(state.rfs)
+
+
+def _include(state, trusted_only):
+    inc = state.rfs.active
+    return jnp.where(trusted_only, inc & state.rfs.trustworthy, inc)
+
+
+def activations(cfg: LWPRConfig, state: LWPRState, x, trusted_only=False):
+    """RF activations w (n_out, max_rfs) at x; 0 for inactive slots (and for
+    untrustworthy RFs if trusted_only)."""
+    q = _q_all(cfg, state, x)
+    return jnp.where(_include(state, trusted_only), _kernel(cfg, q), 0.0)
+
+
+def log_activations(cfg: LWPRConfig, state: LWPRState, x, trusted_only=False):
+    """log w (n_out, max_rfs) computed from q (finite and differentiable far
+    from every RF for the gaussian kernel); -inf where excluded."""
+    q = _q_all(cfg, state, x)
+    return jnp.where(_include(state, trusted_only), _log_kernel(cfg, q), -jnp.inf)
+
+
+# --------------------------------------------------------------------------
+# Persistence
+# --------------------------------------------------------------------------
+
+
+def save(path, cfg: LWPRConfig, state: LWPRState) -> None:
+    """Write config and state to an .npz file (exact round trip)."""
+    arrays = {f"rfs.{k}": np.asarray(v) for k, v in state.rfs._asdict().items()}
+    for k in LWPRState._fields[1:]:
+        arrays[k] = np.asarray(getattr(state, k))
+    arrays["__config__"] = np.asarray(cfg.to_json())
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def load(path):
+    """Read (cfg, state) written by ``save``; dtypes are kept as saved."""
+    with np.load(path, allow_pickle=False) as z:
+        cfg = LWPRConfig.from_json(str(z["__config__"]))
+        rfs = RFState(**{k: jnp.asarray(z[f"rfs.{k}"]) for k in RFState._fields})
+        rest = {k: jnp.asarray(z[k]) for k in LWPRState._fields[1:]}
+    return cfg, LWPRState(rfs=rfs, **rest)

@@ -1,0 +1,596 @@
+"""The reaching experiment: learning inverse kinematics by exploration.
+
+Sections 3.1 and 4.1 of the chapter; protocol, methods and every default in
+docs/reach-protocol.md. A run is a pure function of (static `ReachConfig`,
+PRNG key, noise sigma). One loop iteration is one arm movement for every
+method: a small state machine says whether the movement is the initial
+guess, a finite-difference probe of joint j, or a Levenberg-Marquardt trial,
+and the target index advances when the target is reached or its movement
+cap is hit. `run_batch` runs seeds x noise levels as one compiled program
+(sigma traced) and spreads the run axis over all local devices when there
+are several.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jlearn import arm as arm_lib
+from jlearn import lm
+from jlearn import lwpr
+
+METHODS = ("lm", "naive", "integrated")
+JACOBIANS = ("hybrid", "model", "broyden", "true")
+DAMPINGS = ("diag", "levenberg")
+
+# Phases of the per-target state machine (n = number of joints):
+# INIT (0): move to the initial guess q0; PROBE j (1..n): forward-difference
+# probe of joint j around the last accepted configuration; TRIAL (n+1).
+_INIT = 0
+
+
+def _as_tuple(v):
+    """Hydra hands lists (ListConfig); a frozen, hashable config needs tuples."""
+    if isinstance(v, (str, bytes)) or not isinstance(v, Sequence):
+        try:
+            return tuple(float(e) for e in v)  # e.g. numpy arrays
+        except TypeError:
+            return v
+    return tuple(float(e) for e in v)
+
+
+@functools.lru_cache(maxsize=None)
+def _load_arm_cached(name: str, limits, dtype: str):
+    return arm_lib.load(name, limits=limits)
+
+
+def _load_arm(name: str, limits):
+    """Arms are data (MJCF); load once per (name, limits, default float dtype)."""
+    return _load_arm_cached(name, limits, str(jnp.result_type(float)))
+
+
+def _n_joints(a) -> int:
+    return int(a.n_joints) if hasattr(a, "n_joints") else int(arm_lib.n_joints(a))
+
+
+@dataclasses.dataclass(frozen=True)
+class ReachConfig:
+    """Static configuration of one reaching run (docs/reach-protocol.md).
+
+    Every protocol value is a field with the document's default. Distances
+    in dm, angles of joints in rad, cluster directions in degrees.
+    """
+
+    method: str = "integrated"  # lm | naive | integrated
+    jacobian: str = "hybrid"  # integrated only: hybrid | model | broyden | true
+    damping: str = "diag"  # eq. 5's diag(J^T J), or levenberg (lambda I)
+    tol: float = 0.15  # reached when the measured error <= tol
+    max_moves: int = 100  # movement cap per target
+    fd_h: float = 0.2  # forward-difference probe step (rad)
+    lam0: float = 1.0  # initial LM damping of every target
+    w_cut: float = 0.2  # activation the model must reach to predict (eq. 7)
+    cutoff: float = 0.001  # LWPR prediction / Jacobian cutoff
+    ascent_steps: int = 8  # bounded ascent steps of eq. 6-7
+    bisect_steps: int = 8  # bisection steps onto the w_cut level set
+    # Initial training set (not counted): uniform in a box of joint space.
+    n_init: int = 15
+    init_center: tuple = (0.3, 0.9, 0.9)
+    init_halfwidth: float = 0.15
+    # Evaluation set: clusters visited interleaved.
+    cluster_angles: tuple = (100.0, 190.0, 280.0, 10.0)  # degrees
+    cluster_radius: tuple = (4.0, 6.0)  # range of the centre radius (dm)
+    cluster_jitter: float = 10.0  # per-run jitter of a centre's angle (+- deg)
+    disc_radius: float = 0.6  # points uniform in this disc around a centre
+    n_per_cluster: int = 50
+    # LWPR (input: measured tip position; output: joint angles).
+    init_D: float = 400.0
+    init_alpha: float = 50.0
+    w_gen: float = 0.2
+    norm_in: float = 15.0
+    norm_out: float = 1.0
+    diag_only: bool = True
+    meta: bool = False
+    update_D: bool = True
+    max_rfs: int = 128
+    # The arm.
+    arm: str = "planar3"
+    limits: Any = None  # None: joints 2.. unlimited; else passed to arm.load
+
+    def __post_init__(self):
+        for f in ("init_center", "cluster_angles", "cluster_radius"):
+            object.__setattr__(self, f, _as_tuple(getattr(self, f)))
+        if isinstance(self.limits, Sequence) and not isinstance(self.limits, str):
+            object.__setattr__(self, "limits", _as_tuple(self.limits))
+
+        def bad(field, why):
+            raise ValueError(f"ReachConfig.{field}={getattr(self, field)!r}: {why}")
+
+        if self.method not in METHODS:
+            bad("method", f"unknown method, expected one of {METHODS}")
+        if self.jacobian not in JACOBIANS:
+            bad("jacobian", f"unknown jacobian kind, expected one of {JACOBIANS}")
+        if self.damping not in DAMPINGS:
+            bad("damping", f"unknown damping, expected one of {DAMPINGS}")
+        for f in ("tol", "fd_h", "lam0", "init_D", "init_alpha", "norm_in", "norm_out"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(f, "must be a finite number > 0")
+        for f in ("init_halfwidth", "cluster_jitter", "disc_radius", "cutoff"):
+            v = getattr(self, f)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(f, "must be a finite number >= 0")
+        for f in ("w_cut", "w_gen"):
+            if not (0 < getattr(self, f) < 1):
+                bad(f, "must lie in (0, 1)")
+        for f, lo in (("max_moves", 1), ("n_per_cluster", 1), ("max_rfs", 1), ("n_init", 0),
+                      ("ascent_steps", 0), ("bisect_steps", 0)):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                bad(f, f"must be an integer >= {lo}")
+        if len(self.cluster_angles) < 1:
+            bad("cluster_angles", "needs at least one cluster")
+        if len(self.cluster_radius) != 2 or not (0 <= self.cluster_radius[0] <= self.cluster_radius[1]):
+            bad("cluster_radius", "must be (min, max) with 0 <= min <= max")
+        try:
+            a = _load_arm(self.arm, self.limits)
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            raise ValueError(f"ReachConfig.arm={self.arm!r} / limits={self.limits!r}: {e}") from e
+        if len(self.init_center) != _n_joints(a):
+            bad("init_center", f"needs one angle per joint ({_n_joints(a)})")
+        reach = float(arm_lib.reach_radius(a))
+        far = self.cluster_radius[1] + self.disc_radius
+        if far > reach:
+            bad("cluster_radius", f"with disc_radius={self.disc_radius} puts targets up to {far} dm "
+                f"from the base, outside the arm's reach of {reach} dm")
+
+    @property
+    def n_clusters(self) -> int:
+        return len(self.cluster_angles)
+
+    @property
+    def n_targets(self) -> int:
+        return self.n_clusters * self.n_per_cluster
+
+    @property
+    def learns(self) -> bool:
+        return self.method != "lm"
+
+    def arm_model(self):
+        """The simulated arm (cached)."""
+        return _load_arm(self.arm, self.limits)
+
+    def lwpr_config(self) -> lwpr.LWPRConfig:
+        """The LWPR configuration of this experiment, derived from the fields."""
+        return lwpr.LWPRConfig(
+            n_in=2, n_out=_n_joints(self.arm_model()), max_rfs=self.max_rfs,
+            init_D=self.init_D, init_alpha=self.init_alpha, w_gen=self.w_gen,
+            diag_only=self.diag_only, meta=self.meta, norm_in=self.norm_in,
+            norm_out=self.norm_out, update_D=self.update_D)
+
+
+class ReachResult(NamedTuple):
+    """Per target t = 0..T-1 in visiting order (leading (S, R) from run_batch)."""
+
+    moves: jax.Array  # int32: movements used
+    error: jax.Array  # final measured error |x_d - x_meas| (dm)
+    true_error: jax.Array  # final noise-free error |x_d - fk(q)|
+    reached: jax.Array  # bool: error <= tol
+    n_updates: jax.Array  # int32: LWPR updates so far (initial set included)
+    n_rfs: jax.Array  # int32: RFs over all outputs after the target
+    targets: jax.Array  # (T, 2) desired positions
+    cluster: jax.Array  # int32 cluster of each target
+    n_overflow: jax.Array  # per run: RFs LWPR wanted but had no slot for
+
+
+class _State(NamedTuple):
+    """Loop carry of one run; one iteration = one movement."""
+
+    t: jax.Array  # current target index (T when done)
+    phase: jax.Array  # INIT, PROBE j (1..n), TRIAL (n+1)
+    q0: jax.Array  # initial guess commanded in INIT
+    lms: lm.LMState  # last accepted configuration, residual, damping
+    J: jax.Array  # current estimate of dx/dq (2, n)
+    probes: jax.Array  # measured positions of the probes (n, 2)
+    fd_done: jax.Array  # hybrid: the target's one FD estimate was made
+    moves_t: jax.Array  # movements on the current target
+    m: jax.Array  # counted movements of the run (indexes the noise)
+    n_upd: jax.Array
+    model: Any  # LWPR state (None for lm)
+    sigma: jax.Array
+    k_noise: jax.Array
+    targets: jax.Array
+    out_moves: jax.Array
+    out_error: jax.Array
+    out_true: jax.Array
+    out_reached: jax.Array
+    out_upd: jax.Array
+    out_rfs: jax.Array
+
+
+def _float():
+    return jnp.result_type(float)
+
+
+def make_targets(cfg: ReachConfig, key):
+    """Targets in visiting order and their cluster (protocol step 2-3).
+
+    Cluster c's centre: angle cluster_angles[c] + U(-jitter, jitter) deg,
+    radius U(cluster_radius); points uniform in a disc of disc_radius.
+    Visiting order interleaves clusters: t = i * C + c.
+    """
+    C, P = cfg.n_clusters, cfg.n_per_cluster
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    dt = _float()
+    ang = jnp.deg2rad(jnp.asarray(cfg.cluster_angles, dt)
+                      + cfg.cluster_jitter * jax.random.uniform(k1, (C,), dt, -1.0, 1.0))
+    rad = jax.random.uniform(k2, (C,), dt, cfg.cluster_radius[0], cfg.cluster_radius[1])
+    centres = rad[:, None] * jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+    rho = cfg.disc_radius * jnp.sqrt(jax.random.uniform(k3, (C, P), dt))
+    phi = 2 * jnp.pi * jax.random.uniform(k4, (C, P), dt)
+    pts = centres[:, None, :] + rho[..., None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], -1)
+    targets = jnp.swapaxes(pts, 0, 1).reshape(P * C, 2)
+    cluster = jnp.tile(jnp.arange(C, dtype=jnp.int32), P)
+    return targets, cluster
+
+
+def _keys(key):
+    """Fixed folds of the run key: common random numbers across methods and sigmas."""
+    return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1), jax.random.fold_in(key, 2)
+
+
+def _wrap_diff(a, dq):
+    """Joint-space difference, continuous joints wrapped into [-pi, pi)."""
+    return jnp.where(jnp.asarray(a.wraps), jnp.mod(dq + jnp.pi, 2 * jnp.pi) - jnp.pi, dq)
+
+
+def _min_max_logw(lcfg, model, x):
+    """log of min_d max_k w_dk(x) over trustworthy RFs (eq. 7); -inf if none."""
+    return jnp.min(jnp.max(lwpr.log_activations(lcfg, model, x, trusted_only=True), axis=-1))
+
+
+def ascend(cfg: ReachConfig, model, x_d):
+    """Initial-solution input x_t of the integrated method (eq. 6-7).
+
+    Ascent in input space on f(x) = min_d max_k log w_dk(x) from x_d until
+    f >= log w_cut. Each step is a gradient step whose length solves the
+    linearised level equation f(x) + s |g|^2 = log w_cut + margin; on a
+    Gaussian RF (concave quadratic f) this approaches the level set
+    monotonically from outside. After at most ascent_steps steps, bisection
+    between the last point below and the first point above the level set
+    puts x_t on it (keeping f >= log w_cut). Returns x_d if it already
+    qualifies, and the last point reached if no step crosses the level
+    (or no RF is trustworthy).
+    """
+    lcfg = cfg.lwpr_config()
+    L = jnp.log(jnp.asarray(cfg.w_cut, x_d.dtype))
+    aim = L + 0.05
+    f = functools.partial(_min_max_logw, lcfg, model)
+    vg = jax.value_and_grad(f)
+    max_step = float(cfg.norm_in)
+
+    def step(_, c):
+        x, lo, hi, found = c
+        fx, g = vg(x)
+        now = fx >= L
+        hi = jnp.where(now & ~found, x, hi)
+        found = found | now
+        gg = jnp.sum(g * g)
+        ok = jnp.isfinite(fx) & (gg > 0) & jnp.all(jnp.isfinite(g))
+        s = jnp.where(ok, (aim - fx) / jnp.where(ok, gg, 1.0), 0.0)
+        dx = s * jnp.where(ok, g, 0.0)
+        n = jnp.sqrt(jnp.sum(dx * dx))
+        dx = jnp.where(n > max_step, dx * (max_step / jnp.maximum(n, 1e-30)), dx)
+        lo = jnp.where(found, lo, x)
+        x = jnp.where(found, x, x + dx)
+        return x, lo, hi, found
+
+    x, lo, hi, found = jax.lax.fori_loop(0, cfg.ascent_steps, step, (x_d, x_d, x_d, jnp.array(False)))
+    # The last step's landing point has not been tested yet.
+    last_ok = ~found & (f(x) >= L)
+    hi = jnp.where(last_ok, x, hi)
+    found = found | last_ok
+
+    def bisect(_, c):
+        lo, hi = c
+        mid = 0.5 * (lo + hi)
+        up = f(mid) >= L
+        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, cfg.bisect_steps, bisect, (lo, hi))
+    return jnp.where(found, hi, x)
+
+
+def _model_J(lcfg, cutoff, model, x):
+    """Model Jacobian for LM: J = pinv(G) with G = dq/dx of the learnt IK (so J G = I)."""
+    _, G = lwpr.jacobian(lcfg, model, x, cutoff)
+    return jnp.linalg.pinv(G)
+
+
+def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
+    """Start a target from wherever the arm is: (phase, q0, LM state).
+
+    lm, and naive where the model does not predict at x_d: LM from the current
+    configuration and its last measurement (first movement: probe of joint 1;
+    if that measurement is already within tol, the first movement re-commands
+    the current configuration). naive where the model predicts (some
+    trustworthy RF of every output has w > w_cut): q0 = LWPR(x_d). integrated:
+    q0 = LWPR(x_t) with x_t from the ascent (eq. 6-7).
+    """
+    lms = lm.init(q_arm, x_d - x_arm, cfg.lam0)
+    here = jnp.sqrt(jnp.sum((x_d - x_arm) ** 2)) <= cfg.tol
+    probe0 = jnp.where(here, _INIT, 1).astype(jnp.int32)
+    if cfg.method == "lm":
+        return probe0, q_arm, lms
+    lcfg = cfg.lwpr_config()
+    if cfg.method == "naive":
+        w = jnp.exp(_min_max_logw(lcfg, model, x_d))
+        predicts = w > cfg.w_cut
+        q_pred = arm_lib.wrap(a, lwpr.predict(lcfg, model, x_d, cfg.cutoff)[0])
+        phase = jnp.where(predicts, _INIT, probe0).astype(jnp.int32)
+        return phase, jnp.where(predicts, q_pred, q_arm), lms
+    x_t = ascend(cfg, model, x_d)
+    q0 = arm_lib.wrap(a, lwpr.predict(lcfg, model, x_t, cfg.cutoff)[0])
+    return jnp.asarray(_INIT, jnp.int32), q0, lms
+
+
+def _init(cfg: ReachConfig, key, sigma) -> _State:
+    """Initial training set (protocol step 1, not counted), targets, first setup."""
+    a = cfg.arm_model()
+    n = _n_joints(a)
+    dt = _float()
+    sigma = jnp.asarray(sigma, dt)
+    k_init, k_targets, k_noise = _keys(key)
+    q_init = (jnp.asarray(cfg.init_center, dt)
+              + cfg.init_halfwidth * jax.random.uniform(jax.random.fold_in(k_init, 0), (cfg.n_init, n), dt, -1.0, 1.0))
+    q_init = jax.vmap(lambda q: arm_lib.wrap(a, q))(q_init)
+    k_in = jax.random.fold_in(k_init, 1)
+    x_init = jax.vmap(lambda q, i: arm_lib.measure(a, q, jax.random.fold_in(k_in, i), sigma))(
+        q_init, jnp.arange(cfg.n_init))
+    targets, _ = make_targets(cfg, k_targets)
+    if cfg.n_init > 0:
+        q_arm, x_arm = q_init[-1], x_init[-1]
+    else:
+        q_arm = arm_lib.wrap(a, jnp.asarray(cfg.init_center, dt))
+        x_arm = arm_lib.measure(a, q_arm, jax.random.fold_in(k_in, 0), sigma)
+    if cfg.learns:
+        lcfg = cfg.lwpr_config()
+        model = lwpr.init(lcfg)
+        if cfg.n_init > 0:
+            model = lwpr.fit(lcfg, model, x_init, q_init)
+        n_upd = jnp.asarray(cfg.n_init, jnp.int32)
+    else:
+        model = None
+        n_upd = jnp.asarray(0, jnp.int32)
+    phase, q0, lms = _setup(cfg, a, model, q_arm, x_arm, targets[0])
+    T = cfg.n_targets
+    return _State(
+        t=jnp.asarray(0, jnp.int32), phase=phase, q0=q0, lms=lms,
+        J=jnp.zeros((2, n), dt), probes=jnp.zeros((n, 2), dt),
+        fd_done=jnp.asarray(False), moves_t=jnp.asarray(0, jnp.int32),
+        m=jnp.asarray(0, jnp.int32), n_upd=n_upd, model=model, sigma=sigma,
+        k_noise=k_noise, targets=targets,
+        out_moves=jnp.zeros((T,), jnp.int32), out_error=jnp.zeros((T,), dt),
+        out_true=jnp.zeros((T,), dt), out_reached=jnp.zeros((T,), bool),
+        out_upd=jnp.zeros((T,), jnp.int32), out_rfs=jnp.zeros((T,), jnp.int32))
+
+
+def _step(cfg: ReachConfig, s: _State) -> _State:
+    """One arm movement: command, measure, train, LM bookkeeping, maybe next target."""
+    a = cfg.arm_model()
+    n = _n_joints(a)
+    T = cfg.n_targets
+    x_d = s.targets[jnp.minimum(s.t, T - 1)]
+    is_init = s.phase == _INIT
+    is_probe = (s.phase >= 1) & (s.phase <= n)
+    is_trial = s.phase == n + 1
+    j = jnp.clip(s.phase - 1, 0, n - 1)
+
+    # The commanded configuration.
+    q_probe = lm.fd_probes(s.lms.q, cfg.fd_h)[j]
+    q_trial = lm.propose(s.lms, s.J, cfg.damping)
+    q_raw = jnp.where(is_init, s.q0, jnp.where(is_probe, q_probe, q_trial))
+    q = arm_lib.wrap(a, q_raw)
+
+    # Move and measure (noise indexed by the run's movement count).
+    x = arm_lib.measure(a, q, jax.random.fold_in(s.k_noise, s.m), s.sigma)
+    x_true = arm_lib.fk(a, q)
+    r = x_d - x
+    err = jnp.sqrt(jnp.sum(r * r))
+
+    # Every movement trains LWPR in the learning methods: (x_meas, q_cmd).
+    if cfg.learns:
+        lcfg = cfg.lwpr_config()
+        model, _ = lwpr.update(lcfg, s.model, x, q)
+        n_upd = s.n_upd + 1
+    else:
+        model, n_upd = s.model, s.n_upd
+
+    # LM bookkeeping: INIT starts LM at q0, a TRIAL is accepted or rejected.
+    x_acc = x_d - s.lms.r  # measurement at the last accepted configuration
+    lms_acc, accepted = lm.accept(s.lms, q, r)
+    lms = jax.tree.map(lambda i, t_, o: jnp.where(is_init, i, jnp.where(is_trial, t_, o)),
+                       lm.init(q, r, cfg.lam0), lms_acc, s.lms)
+    accepted = is_trial & accepted
+    rejected = is_trial & ~accepted
+    probes = s.probes.at[j].set(jnp.where(is_probe, x, s.probes[j]))
+    last_probe = is_probe & (j == n - 1)
+
+    # Jacobian estimate and next phase.
+    trial = jnp.asarray(n + 1, jnp.int32)
+    nxt_probe = jnp.where(last_probe, trial, s.phase + 1).astype(jnp.int32)
+    fd_done = s.fd_done
+    if cfg.method in ("lm", "naive"):
+        J = jnp.where(last_probe, lm.fd_jacobian(x_acc, probes, cfg.fd_h), s.J)
+        phase = jnp.where(is_init | accepted, 1, jnp.where(is_probe, nxt_probe, trial))
+    else:
+        jk = cfg.jacobian
+        if jk == "true":
+            J_new = arm_lib.jacobian(a, q)
+        else:
+            J_new = _model_J(lcfg, cfg.cutoff, model, x)
+        if jk in ("model", "true"):
+            J = jnp.where(is_init | accepted, J_new, s.J)
+            phase = trial
+        elif jk == "broyden":
+            J_b = lm.broyden(s.J, _wrap_diff(a, q - s.lms.q), x - x_acc)
+            J = jnp.where(is_init, J_new, jnp.where(is_trial, J_b, s.J))
+            phase = trial
+        else:  # hybrid: model Jacobians until the first rejected trial, then one FD estimate
+            J_fd = lm.fd_jacobian(x_acc, probes, cfg.fd_h)
+            J = jnp.where(is_init | (accepted & ~s.fd_done), J_new, jnp.where(last_probe, J_fd, s.J))
+            go_fd = rejected & ~s.fd_done
+            phase = jnp.where(go_fd, 1, jnp.where(is_probe, nxt_probe, trial))
+            fd_done = s.fd_done | go_fd
+    phase = jnp.asarray(phase, jnp.int32)
+
+    # Target bookkeeping.
+    moves_t = s.moves_t + 1
+    done = (err <= cfg.tol) | (moves_t >= cfg.max_moves)
+    t = s.t
+    rec = lambda buf, v: buf.at[t].set(jnp.where(done, v, buf[t]))
+    n_rfs = jnp.sum(lwpr.num_rfs(model)).astype(jnp.int32) if cfg.learns else jnp.asarray(0, jnp.int32)
+    out = dict(
+        out_moves=rec(s.out_moves, moves_t), out_error=rec(s.out_error, err),
+        out_true=rec(s.out_true, jnp.sqrt(jnp.sum((x_d - x_true) ** 2))),
+        out_reached=rec(s.out_reached, err <= cfg.tol), out_upd=rec(s.out_upd, n_upd),
+        out_rfs=rec(s.out_rfs, n_rfs))
+
+    # The next target starts from here.
+    t_next = t + 1
+    ph_n, q0_n, lms_n = _setup(cfg, a, model, q, x, s.targets[jnp.minimum(t_next, T - 1)])
+    sel = lambda new, old: jnp.where(done, new, old)
+    return s._replace(
+        t=jnp.where(done, t_next, t).astype(jnp.int32),
+        phase=sel(ph_n, phase).astype(jnp.int32),
+        q0=sel(q0_n, s.q0),
+        lms=jax.tree.map(sel, lms_n, lms),
+        J=J, probes=probes,
+        fd_done=jnp.where(done, False, fd_done),
+        moves_t=jnp.where(done, 0, moves_t).astype(jnp.int32),
+        m=s.m + 1, n_upd=n_upd, model=model, **out)
+
+
+def _result(cfg: ReachConfig, s: _State) -> ReachResult:
+    cluster = jnp.tile(jnp.arange(cfg.n_clusters, dtype=jnp.int32), cfg.n_per_cluster)
+    n_over = (jnp.sum(s.model.n_overflow).astype(jnp.int32) if cfg.learns
+              else jnp.asarray(0, jnp.int32))
+    return ReachResult(
+        moves=s.out_moves, error=s.out_error, true_error=s.out_true, reached=s.out_reached,
+        n_updates=s.out_upd, n_rfs=s.out_rfs, targets=s.targets, cluster=cluster,
+        n_overflow=n_over)
+
+
+def _check_sigma(sigma):
+    """sigma must be >= 0; checked on concrete values before anything compiles."""
+    try:
+        v = np.asarray(sigma, dtype=float)
+    except (TypeError, jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return  # traced: the caller's responsibility
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError(f"sigma={sigma!r}: noise levels must be finite and >= 0")
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _run_jit(cfg: ReachConfig, key, sigma) -> ReachResult:
+    s = _init(cfg, key, sigma)
+    s = jax.lax.while_loop(lambda s: s.t < cfg.n_targets, functools.partial(_step, cfg), s)
+    return _result(cfg, s)
+
+
+def run(cfg: ReachConfig, key, sigma) -> ReachResult:
+    """One run of the protocol: per-target arrays in visiting order (jittable)."""
+    _check_sigma(sigma)
+    return _run_jit(cfg, key, sigma)
+
+
+# Host side of the progress callback: the compiled program calls one fixed
+# function; run_batch installs the caller's callable here for its duration.
+_PROGRESS: list = [None, -1]
+
+
+def _emit_progress(done, total):
+    fn = _PROGRESS[0]
+    d = int(done)
+    if fn is not None and d != _PROGRESS[1]:
+        _PROGRESS[1] = d
+        fn(d, int(total))
+
+
+PROGRESS_EVERY = 10  # targets between progress reports
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
+    """(S, R) lanes: vmap over sigmas of vmap over keys, one batched movement loop.
+
+    The loop runs while any lane has targets left; finished lanes keep their
+    state (masked), which is what vmap of a while_loop does, made explicit so
+    that one progress report covers all lanes.
+    """
+    T = cfg.n_targets
+    lanes = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, None)), in_axes=(None, 0))
+    s = lanes(functools.partial(_init, cfg))(keys, sigmas)
+    step = jax.vmap(jax.vmap(functools.partial(_step, cfg)))
+
+    def body(c):
+        s, last = c
+        new = step(s)
+        live = s.t < T
+        s = jax.tree.map(lambda nw, od: jnp.where(live.reshape(live.shape + (1,) * (nw.ndim - 2)), nw, od),
+                         new, s)
+        if with_progress:
+            tmin = jnp.min(s.t)
+            bucket = tmin // PROGRESS_EVERY
+            jax.lax.cond(bucket != last, lambda: jax.debug.callback(_emit_progress, tmin, T),
+                         lambda: None)
+            last = bucket
+        return s, last
+
+    s, _ = jax.lax.while_loop(lambda c: jnp.any(c[0].t < T), body, (s, jnp.asarray(0, jnp.int32)))
+    return jax.vmap(jax.vmap(functools.partial(_result, cfg)))(s)
+
+
+def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
+              shard="auto") -> ReachResult:
+    """Runs for every (sigma, key): ReachResult with leading axes (S, R), on the host.
+
+    One compiled program per (cfg, S, R); sigma is traced, so new noise
+    levels do not recompile. progress(targets_done_min, targets_total) is
+    called every PROGRESS_EVERY targets of the slowest lane. With several
+    local devices (shard="auto"; False disables) the run axis is split over a
+    1-D mesh: R is padded to a multiple of the device count, keys are
+    sharded, sigmas replicated, and the results gathered and stripped.
+    """
+    _check_sigma(sigmas)
+    sigmas = jnp.asarray(sigmas, _float()).reshape(-1)
+    keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
+    R = keys.shape[0]
+    devs = jax.local_devices()
+    if shard not in ("auto", True, False):
+        raise ValueError(f"shard={shard!r}: expected 'auto', True or False")
+    if shard and len(devs) > 1:
+        nd = len(devs)
+        pad = (-R) % nd
+        if pad:
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)], axis=0)
+        mesh = Mesh(np.asarray(devs), ("runs",))
+        keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("runs")))
+        sigmas = jax.device_put(sigmas, NamedSharding(mesh, PartitionSpec()))
+    _PROGRESS[:] = [progress, -1]
+    try:
+        out = _batch(cfg, progress is not None, keys, sigmas)
+        out = jax.device_get(out)
+        if progress is not None:
+            _emit_progress(cfg.n_targets, cfg.n_targets)
+    finally:
+        _PROGRESS[:] = [None, -1]
+    return ReachResult(*(np.asarray(v)[:, :R] for v in out))

@@ -1,0 +1,135 @@
+"""Statistics of reaching runs (the chapter's section 4.1 numbers), on host NumPy arrays.
+
+One *cell* is one (method, noise level): `moves` of shape (R, T), R runs x T targets in
+visiting order. What the chapter reports and how it is computed here:
+
+- Tp totals ("Tp1 (130)", Figs. 3-5): per cluster, the sum over the cluster's targets of the
+  mean over runs of the movements.
+- The last 100 targets (Fig. 2 and the t-tests): mean with a bootstrap 95% CI that resamples
+  runs (the independent unit; targets of one run are not independent), and quartiles of the
+  pooled per-(run, target) counts.
+- naive vs integrated: Welch's t-test on the pooled last-100 counts (the chapter's test);
+  paired t-test and Wilcoxon signed-rank on per-seed differences of the per-run means (runs
+  of one seed share initial set, targets and noise draws across methods).
+"""
+
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+from scipy import stats as st
+
+
+def last_n_slice(n_targets: int, last_n: int = 100) -> slice:
+    """The chapter's "last 100 evaluation points"; for short runs, at most the second half."""
+    n = max(1, min(int(last_n), n_targets - n_targets // 2))
+    return slice(n_targets - n, n_targets)
+
+
+def per_target_mean(moves: np.ndarray) -> np.ndarray:
+    """Mean over runs of each target's movements, (R, T) -> (T,) (the curves of Figs. 3-5)."""
+    return np.asarray(moves, dtype=float).mean(axis=0)
+
+
+def cluster_totals(moves: np.ndarray, cluster: np.ndarray,
+                   n_clusters: Optional[int] = None) -> np.ndarray:
+    """Tp totals: per cluster c, sum over its targets t of mean_r moves[r, t]. -> (C,)."""
+    cluster = np.asarray(cluster).reshape(-1)
+    c = int(cluster.max()) + 1 if n_clusters is None else int(n_clusters)
+    return np.bincount(cluster, weights=per_target_mean(moves), minlength=c)[:c]
+
+
+def quartiles(x: np.ndarray) -> np.ndarray:
+    """(min, Q1, median, Q3, max) of all values of x (linear interpolation)."""
+    return np.percentile(np.asarray(x, dtype=float).reshape(-1), [0, 25, 50, 75, 100])
+
+
+def bootstrap_ci(x: np.ndarray, n_boot: int = 10000, level: float = 0.95,
+                 seed: int = 0) -> np.ndarray:
+    """Percentile bootstrap CI of the mean of the 1-D sample x (scipy.stats.bootstrap)."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    if x.size < 2 or np.all(x == x[0]):
+        m = x.mean() if x.size else np.nan
+        return np.array([m, m]) if x.size >= 2 else np.array([np.nan, np.nan])
+    res = st.bootstrap((x,), np.mean, n_resamples=n_boot, confidence_level=level,
+                       method="percentile", random_state=np.random.default_rng(seed))
+    return np.array([res.confidence_interval.low, res.confidence_interval.high])
+
+
+def summarize(moves: np.ndarray, reached: np.ndarray, cluster: np.ndarray,
+              n_rfs: Optional[np.ndarray] = None, last_n: int = 100, n_boot: int = 10000,
+              seed: int = 0) -> Dict[str, object]:
+    """Every per-cell number of the report. moves, reached, n_rfs: (R, T); cluster: (T,)."""
+    moves = np.asarray(moves, dtype=float)
+    reached = np.asarray(reached, dtype=bool)
+    r, t = moves.shape
+    sl = last_n_slice(t, last_n)
+    last = moves[:, sl]
+    run_means = last.mean(axis=1)
+    out = {
+        "runs": r, "targets": t, "last_n": sl.stop - sl.start,
+        "tp": cluster_totals(moves, cluster),
+        "mean_all": float(moves.mean()),
+        "mean_last": float(last.mean()),
+        "ci_last": bootstrap_ci(run_means, n_boot=n_boot, seed=seed),
+        "sd_last": float(last.std(ddof=1)) if last.size > 1 else np.nan,
+        "quartiles_last": quartiles(last),
+        "reached_all": float(reached.mean()),
+        "reached_last": float(reached[:, sl].mean()),
+    }
+    if n_rfs is not None:
+        out["rfs_final"] = float(np.asarray(n_rfs, dtype=float)[:, -1].mean())
+    return out
+
+
+def cohen_d(a: np.ndarray, b: np.ndarray) -> float:
+    """(mean a - mean b) / sqrt((var a + var b) / 2): the effect size beside Welch's t."""
+    a, b = np.asarray(a, float).reshape(-1), np.asarray(b, float).reshape(-1)
+    s = np.sqrt((a.var(ddof=1) + b.var(ddof=1)) / 2.0)
+    return float((a.mean() - b.mean()) / s) if s > 0 else np.nan
+
+
+def rank_biserial(d: np.ndarray) -> float:
+    """Matched-pairs rank-biserial correlation (W+ - W-) / (W+ + W-), zeros dropped."""
+    d = np.asarray(d, float).reshape(-1)
+    d = d[d != 0]
+    if d.size == 0:
+        return np.nan
+    ranks = st.rankdata(np.abs(d))
+    wp, wm = ranks[d > 0].sum(), ranks[d < 0].sum()
+    return float((wp - wm) / (wp + wm))
+
+
+def compare(a_last: np.ndarray, b_last: np.ndarray, a_ids: Optional[Sequence[int]] = None,
+            b_ids: Optional[Sequence[int]] = None) -> Dict[str, float]:
+    """Tests of "a needs more movements than b" on their last-n targets, (Ra, n) and (Rb, n).
+
+    diff = mean(a) - mean(b). Welch: pooled per-(run, target) counts. Paired: the per-run
+    means of the runs both cells share (by run id; all runs in order when ids are None).
+    """
+    a_last, b_last = np.asarray(a_last, float), np.asarray(b_last, float)
+    out = {"diff": float(a_last.mean() - b_last.mean())}
+    if a_last.size > 1 and b_last.size > 1 and (a_last.std() > 0 or b_last.std() > 0):
+        w = st.ttest_ind(a_last.reshape(-1), b_last.reshape(-1), equal_var=False)
+        out.update(welch_t=float(w.statistic), welch_p=float(w.pvalue),
+                   welch_d=cohen_d(a_last, b_last))
+    else:
+        out.update(welch_t=np.nan, welch_p=np.nan, welch_d=np.nan)
+    if a_ids is None or b_ids is None:
+        n = min(len(a_last), len(b_last))
+        ia, ib = np.arange(n), np.arange(n)
+    else:
+        common, ia, ib = np.intersect1d(np.asarray(a_ids), np.asarray(b_ids),
+                                        return_indices=True)
+    d = a_last[ia].mean(axis=1) - b_last[ib].mean(axis=1)
+    out["n_pairs"] = int(d.size)
+    out.update(paired_t=np.nan, paired_p=np.nan, paired_dz=np.nan, wilcoxon_w=np.nan,
+               wilcoxon_p=np.nan, wilcoxon_r=np.nan)
+    if d.size >= 2 and d.std(ddof=1) > 0:
+        p = st.ttest_rel(a_last[ia].mean(axis=1), b_last[ib].mean(axis=1))
+        out.update(paired_t=float(p.statistic), paired_p=float(p.pvalue),
+                   paired_dz=float(d.mean() / d.std(ddof=1)))
+    if d.size >= 2 and np.any(d != 0):
+        w = st.wilcoxon(d)
+        out.update(wilcoxon_w=float(w.statistic), wilcoxon_p=float(w.pvalue),
+                   wilcoxon_r=rank_biserial(d))
+    return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import os
 import pathlib
 import platform
@@ -36,23 +37,33 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def time_call(fn, arg, repeats: int, min_seconds: float):
-    """Per-call wall times (s): at least `repeats` calls and `min_seconds` in all."""
-    jax.block_until_ready(fn(arg))  # compile
-    jax.block_until_ready(fn(arg))
-    times = []
+def time_call(fn, repeats: int, min_seconds: float):
+    """Per-call wall and process-CPU times (s): at least `repeats` calls and `min_seconds`.
+
+    The CPU time (all threads of this process) is what the call costs a
+    core of its own; on a shared machine the wall time also holds the time
+    other processes took from it.
+    """
+    jax.block_until_ready(fn())  # compile
+    jax.block_until_ready(fn())
+    wall, cpu = [], []
     start = time.perf_counter()
-    while len(times) < repeats or time.perf_counter() - start < min_seconds:
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(arg))
-        times.append(time.perf_counter() - t0)
-    return np.array(times)
+    while len(wall) < repeats or time.perf_counter() - start < min_seconds:
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn())
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall), np.array(cpu)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64], help="frames per call (1 = no vmap)")
     ap.add_argument("--filter-chunks", type=int, nargs="+", default=[1, 32], help="GistConfig.filter_chunk values")
+    ap.add_argument(
+        "--modes", nargs="+", default=["vmap", "map"], choices=["vmap", "map"],
+        help="how batches run: jit(vmap(gist)) or jit(lax.map(gist)) (frames in sequence)",
+    )
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--input-size", type=int, nargs=2, default=[128, 128], metavar=("H", "W"))
     ap.add_argument("--repeats", type=int, default=20, help="minimum timed calls per row")
@@ -71,26 +82,21 @@ def main(argv=None):
     rows = []
     for chunk in args.filter_chunks:
         cfg = gist.GistConfig(filter_chunk=chunk)
-        single = jax.jit(lambda im, cfg=cfg: gist.gist(cfg, im))
-        batched = jax.jit(jax.vmap(lambda im, cfg=cfg: gist.gist(cfg, im)))
+        one = functools.partial(gist.gist, cfg)
+        fns = {"vmap": jax.jit(jax.vmap(one)), "map": jax.jit(lambda ims, one=one: jax.lax.map(one, ims))}
+        single = jax.jit(one)
         for b in args.batches:
             imgs = jax.device_put(jnp.asarray(rng.random((b, h, w)) * 255, dtype))
-            fn, arg = (single, imgs[0]) if b == 1 else (batched, imgs)
-            t = time_call(fn, arg, args.repeats, args.min_seconds) / b * 1e3
-            rows.append((f"jax gist, filter_chunk={chunk}", b, np.min(t), np.median(t), len(t)))
-            print(rows[-1], flush=True)
+            for mode in ["single"] if b == 1 else args.modes:
+                fn = (lambda: single(imgs[0])) if b == 1 else (lambda f=fns[mode]: f(imgs))
+                wall, cpu = time_call(fn, args.repeats, args.min_seconds)
+                rows.append((f"jax gist, filter_chunk={chunk}", mode, b, wall / b * 1e3, cpu / b * 1e3))
+                print(rows[-1][:3], f"wall min {rows[-1][3].min():.2f} ms, cpu median {np.median(rows[-1][4]):.2f} ms", flush=True)
     if args.cv:
         cfg = gist.GistConfig()
         img = (rng.random((h, w)) * 255).astype(np.float32)
-        gist.gist_cv(cfg, img, np.float32)
-        t = []
-        start = time.perf_counter()
-        while len(t) < args.repeats or time.perf_counter() - start < args.min_seconds:
-            t0 = time.perf_counter()
-            gist.gist_cv(cfg, img, np.float32)
-            t.append(time.perf_counter() - t0)
-        t = np.array(t) * 1e3
-        rows.append(("gist_cv (OpenCV, float32)", 1, np.min(t), np.median(t), len(t)))
+        wall, cpu = time_call(lambda: gist.gist_cv(cfg, img, np.float32), args.repeats, args.min_seconds)
+        rows.append(("gist_cv (OpenCV, float32)", "single", 1, wall * 1e3, cpu * 1e3))
 
     try:
         affinity = len(os.sched_getaffinity(0))
@@ -107,12 +113,19 @@ def main(argv=None):
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M UTC}, "
         f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
         "",
-        "ms per frame = wall time of one jitted call / frames in it (batches: jit(vmap(gist))).",
+        "ms per frame = time of one jitted call / frames in it; batches as jit(vmap(gist)) or",
+        "jit(lax.map(gist)). Wall: elapsed time; CPU: process CPU time of the call (all threads),",
+        "the cost on a core of its own when the machine is shared.",
         "",
-        "| implementation | frames per call | ms per frame (min) | ms per frame (median) | frames/s (median) | calls |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| implementation | batching | frames per call | wall ms/frame (min) | wall ms/frame (median) "
+        "| CPU ms/frame (median) | frames/s (CPU median) | calls |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
-    lines = [f"| {name} | {b} | {mn:.2f} | {md:.2f} | {1e3 / md:.0f} | {n} |" for name, b, mn, md, n in rows]
+    lines = [
+        f"| {name} | {mode} | {b} | {wall.min():.2f} | {np.median(wall):.2f} | {np.median(cpu):.2f} "
+        f"| {1e3 / np.median(cpu):.0f} | {len(wall)} |"
+        for name, mode, b, wall, cpu in rows
+    ]
     text = "\n".join(header + lines) + "\n"
     print(text)
     out = pathlib.Path(args.out)

@@ -393,7 +393,6 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         print(f"[jlearn] {cfg.method.name}: complete results in {path}, skipped")
         return {"skipped": True, "path": path}
     os.makedirs(out_dir, exist_ok=True)
-    setup_jax(JaxConf(**OmegaConf.to_container(cfg.jax)))
     import jax
 
     e = cfg.experiment
@@ -428,6 +427,7 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
 def run_job(cfg: DictConfig) -> Dict[str, Any]:
     """Validate, then dispatch on the experiment."""
     validate(cfg)
+    setup_jax(JaxConf(**OmegaConf.to_container(cfg.jax)))  # before anything compiles
     out_dir = job_dir(cfg)
     name = cfg.experiment.name
     if name == "reach":

@@ -377,18 +377,24 @@ def _quad(cfg, D, dx):
 
 
 def _kernel(cfg, q):
-    """w(q): gaussian exp(-q/2); bisquare (1-q/4)^2 for q < 2 else 0 (doc)."""
+    """w(q): gaussian exp(-q/2); bisquare (1-q/4)^2 where 1 - q/4 > 0, else 0.
+
+    The bisquare support is q < 4, as the reference computes it
+    (lwpr_aux.c: w = 1 - q/4, 0 if negative, then squared), so that w is
+    continuous; the doc's table says "q < 2", which would make w jump from
+    1/4 to 0."""
     if cfg.kernel == "gaussian":
         return jnp.exp(-0.5 * q)
-    return jnp.where(q < 2.0, jnp.square(1.0 - 0.25 * q), 0.0)
+    a = 1.0 - 0.25 * q
+    return jnp.where(a > 0.0, a * a, 0.0)
 
 
 def _log_kernel(cfg, q):
     """log w(q) computed from q (finite far from the centre for gaussian)."""
     if cfg.kernel == "gaussian":
         return -0.5 * q
-    safe = jnp.where(q < 2.0, q, 0.0)
-    return jnp.where(q < 2.0, 2.0 * jnp.log1p(-0.25 * safe), -jnp.inf)
+    a = 1.0 - 0.25 * q
+    return jnp.where(a > 0.0, 2.0 * jnp.log(jnp.where(a > 0.0, a, 1.0)), -jnp.inf)
 
 
 def _kernel_derivs(cfg, w):

@@ -309,10 +309,42 @@ def ascend(cfg: ReachConfig, model, x_d):
     return jnp.where(found, hi, x)
 
 
+def _measure(x_true, key, sigma):
+    """arm.measure from an already computed tip position (one MJX pass per movement)."""
+    return x_true + jnp.asarray(sigma, x_true.dtype) * jax.random.normal(key, x_true.shape, x_true.dtype)
+
+
+def _pinv_tall(G):
+    """pinv of a tall (n, 2) matrix: (G^T G)^-1 G^T, closed-form 2x2 inverse.
+
+    A (near) rank-deficient G is handled like pinv's cutoff: directions whose
+    squared singular value is below 30 eps times the largest are dropped
+    (eigen-decomposition of the 2x2 Gram matrix), so an all-zero G (no model
+    there) gives J = 0.
+    """
+    A = G.T @ G
+    a, b, d = A[0, 0], A[0, 1], A[1, 1]
+    tr, det = a + d, a * d - b * b
+    disc = jnp.sqrt(jnp.maximum(0.25 * (a - d) ** 2 + b * b, 0.0))
+    l1, l2 = 0.5 * tr + disc, 0.5 * tr - disc  # eigenvalues, l1 >= l2
+    eps = jnp.finfo(G.dtype).eps * max(G.shape) * 10
+    # Eigenvector of l1: (b, l1 - a) or (l1 - d, b), whichever is better conditioned.
+    v = jnp.where(jnp.abs(a - l1) < jnp.abs(d - l1), jnp.stack([l1 - d, b]), jnp.stack([b, l1 - a]))
+    nv = jnp.sqrt(jnp.sum(v * v))
+    v = jnp.where(nv > 0, v / jnp.where(nv > 0, nv, 1.0), jnp.array([1.0, 0.0], G.dtype))
+    u = jnp.stack([-v[1], v[0]])
+    keep1 = l1 > 0
+    keep2 = l2 > eps * l1
+    inv1 = jnp.where(keep1, 1.0 / jnp.where(keep1, l1, 1.0), 0.0)
+    inv2 = jnp.where(keep2 & keep1, 1.0 / jnp.where(keep2 & keep1, l2, 1.0), 0.0)
+    Ainv = inv1 * jnp.outer(v, v) + inv2 * jnp.outer(u, u)
+    return Ainv @ G.T
+
+
 def _model_J(lcfg, cutoff, model, x):
     """Model Jacobian for LM: J = pinv(G) with G = dq/dx of the learnt IK (so J G = I)."""
     _, G = lwpr.jacobian(lcfg, model, x, cutoff)
-    return jnp.linalg.pinv(G)
+    return _pinv_tall(G)
 
 
 def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
@@ -401,8 +433,8 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     q = arm_lib.wrap(a, q_raw)
 
     # Move and measure (noise indexed by the run's movement count).
-    x = arm_lib.measure(a, q, jax.random.fold_in(s.k_noise, s.m), s.sigma)
     x_true = arm_lib.fk(a, q)
+    x = _measure(x_true, jax.random.fold_in(s.k_noise, s.m), s.sigma)
     r = x_d - x
     err = jnp.sqrt(jnp.sum(r * r))
 

@@ -54,7 +54,8 @@ class RF:
 def _kernel(kind, q):
     if kind == "gaussian":
         return np.exp(-0.5 * q)
-    return (1.0 - q / 4.0) ** 2 if q < 2.0 else 0.0
+    a = 1.0 - q / 4.0
+    return a * a if a > 0.0 else 0.0
 
 
 def _dw(kind, w):

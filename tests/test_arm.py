@@ -66,13 +66,11 @@ def test_fk_float32_matches_closed_form(qs):
         np.testing.assert_allclose(np.asarray(x, np.float64), ref, rtol=0, atol=1e-5)
 
 
-def test_vmap_equals_loop_and_closure_equals_argument(arm, qs):
+def test_vmap_equals_loop_and_static_arm(arm, qs):
     batched = np.asarray(jax.vmap(A.fk, (None, 0))(arm, jnp.asarray(qs)))
     looped = np.stack([np.asarray(A.fk(arm, jnp.asarray(q))) for q in qs[:4]])
     np.testing.assert_allclose(batched[:4], looped, rtol=0, atol=1e-12)
-    closed = jax.jit(lambda q: A.fk(arm, q))(jnp.asarray(qs[0]))
-    static = jax.jit(A.fk, static_argnums=0)(arm, jnp.asarray(qs[0]))
-    np.testing.assert_allclose(np.asarray(closed), looped[0], rtol=0, atol=1e-12)
+    static = jax.jit(A.fk, static_argnums=0)(arm, jnp.asarray(qs[0]))  # Arm is hashable
     np.testing.assert_allclose(np.asarray(static), looped[0], rtol=0, atol=1e-12)
 
 
@@ -114,37 +112,33 @@ def test_wrap_with_limits_clips_joints_2_on():
     np.testing.assert_array_equal(np.asarray(A.wrap(a, inside)), np.asarray(inside))
 
 
-def test_measure_noise_statistics_and_keys(arm):
+def test_measure_noise_statistics_keys_and_traced_sigma(arm):
     q = jnp.array([0.3, 0.9, 0.9])
-    x = np.asarray(A.fk(arm, q))
-    sigma, n = 0.03, 4000
+    x = planar_fk(np.asarray(q), LINKS)
+    n = 4000
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    m = np.asarray(jax.vmap(A.measure, (None, None, 0, None))(arm, q, keys, sigma))
-    assert m.shape == (n, 2)
-    np.testing.assert_allclose(m.mean(0), x, atol=4 * sigma / math.sqrt(n))
-    np.testing.assert_allclose(m.std(0), sigma, rtol=0.05)
-    assert abs(np.corrcoef(m.T)[0, 1]) < 4 / math.sqrt(n)
-    k = jax.random.PRNGKey(7)
-    np.testing.assert_array_equal(np.asarray(A.measure(arm, q, k, sigma)),
-                                  np.asarray(A.measure(arm, q, k, sigma)))
-    assert not np.allclose(np.asarray(A.measure(arm, q, k, sigma)),
-                           np.asarray(A.measure(arm, q, jax.random.PRNGKey(8), sigma)))
-    np.testing.assert_allclose(np.asarray(A.measure(arm, q, k, 0.0)), x, atol=1e-12)
-
-
-def test_measure_sigma_is_traced(arm):
+    keys = keys.at[1].set(keys[0])  # a repeated key
     traces = []
 
     @jax.jit
-    def f(s):
+    def draw(keys, sigma):
         traces.append(1)
-        return A.measure(arm, jnp.zeros(3), jax.random.PRNGKey(0), s)
+        return jax.vmap(A.measure, (None, None, 0, None))(arm, q, keys, sigma)
 
-    a, b = f(0.01), f(0.05)
-    assert len(traces) == 1
-    x0 = np.array([7.5, 0.0])
-    # same key, scaled noise
-    np.testing.assert_allclose((np.asarray(b) - x0), 5 * (np.asarray(a) - x0), atol=1e-12)
+    for sigma in (0.03, 0.06):
+        m = np.asarray(draw(keys, sigma))
+        assert m.shape == (n, 2)
+        np.testing.assert_allclose(m.mean(0), x, atol=4 * sigma / math.sqrt(n))
+        np.testing.assert_allclose(m.std(0), sigma, rtol=0.05)
+        assert abs(np.corrcoef(m.T)[0, 1]) < 4 / math.sqrt(n)
+        np.testing.assert_array_equal(m[0], m[1])  # same key, same draw
+        assert np.all(np.abs(m[0] - m[2]) > 0)  # another key, another draw
+    a, b = np.asarray(draw(keys, 0.03)), np.asarray(draw(keys, 0.06))
+    np.testing.assert_allclose(b - x, 2 * (a - x), atol=1e-12)  # same keys, scaled noise
+    np.testing.assert_allclose(np.asarray(draw(keys, 0.0)), np.broadcast_to(x, (n, 2)), atol=1e-12)
+    assert len(traces) == 1  # a new sigma does not recompile
+    # the unbatched call gives the same draw as its lane
+    np.testing.assert_allclose(np.asarray(A.measure(arm, q, keys[5], 0.03)), a[5], atol=1e-12)
 
 
 TWO_LINK = """

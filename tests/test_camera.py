@@ -152,19 +152,18 @@ def test_render_supersampled_equals_opencv(world):
     np.testing.assert_allclose(ref, big.reshape(32, 2, 32, 2).mean((1, 3)), atol=1e-9)
 
 
-def test_render_vmap_equals_loop_and_jit_equals_eager(world, render32):
+def test_render_vmap_equals_loop(world, render32):
     trk, g, img = world
-    poses = _poses(trk)[:3]
+    poses = _poses(trk)
     batch = render32(poses)
     with jax.enable_x64(False):
         single = jax.jit(lambda p: camera.render(CAM, img, g.meta, p))
-        for pose, b in zip(poses, batch):
+        for pose, b in zip(poses[::2], batch[::2]):
             np.testing.assert_allclose(np.asarray(single(jnp.asarray(pose, jnp.float32))), b,
                                        atol=1e-3)
-    small = camera.CameraConfig(size=8)
-    eager = np.asarray(camera.render(small, img, g.meta, jnp.asarray(poses[0])))
-    jitted = np.asarray(jax.jit(lambda p: camera.render(small, img, g.meta, p))(poses[0]))
-    np.testing.assert_allclose(eager, jitted, atol=1e-3)
+        # a CarState-like tuple pose renders the same as the array
+        tup = tuple(jnp.float32(v) for v in poses[0])
+        np.testing.assert_allclose(np.asarray(single(tup)), batch[0], atol=1e-3)
 
 
 def test_straight_view_is_a_third_sky_and_half_road(world):

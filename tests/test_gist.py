@@ -79,6 +79,15 @@ def test_matches_opencv_resized(shape):
     assert _rel(f, gist.gist_cv(CFG, im)) < 1e-3
 
 
+def test_matches_opencv_other_config():
+    """A smaller, non-default bank and grid (fewer scales and orientations, pad = image size)."""
+    cfg = gist.GistConfig(image_size=32, n_scales=3, n_orientations=6, n_blocks=4, pad=32, channel_sigma=5.0)
+    im = _structured(48)
+    f = np.asarray(GIST(cfg, jnp.asarray(im)))
+    assert f.shape == (3 * 6 * 16,) == (gist.n_features(cfg),)
+    assert _rel(f, gist.gist_cv(cfg, im)) < 1e-3
+
+
 def test_matches_opencv_float32(images):
     with jax.enable_x64(False):
         f = np.asarray(GIST(CFG, jnp.asarray(images[1], jnp.float32)))
@@ -133,9 +142,10 @@ def test_feature_order_localised_patch():
 
 
 def test_prefilter_constant_is_zero():
+    pre = jax.jit(gist.prefilter, static_argnums=0)
     for c in (0.0, 37.0, 255.0):
         im = np.full((S, S), c)
-        assert np.max(np.abs(np.asarray(gist.prefilter(CFG, jnp.asarray(im))))) < 1e-10
+        assert np.max(np.abs(np.asarray(pre(CFG, jnp.asarray(im))))) < 1e-10
         assert np.max(np.abs(gist.prefilter_cv(CFG, im))) < 1e-10
     assert np.max(np.abs(np.asarray(GIST(CFG, jnp.full((S, S), 37.0))))) < 1e-10
 
@@ -151,7 +161,8 @@ def test_prefilter_matches_fft_reference(images):
     out = x - np.real(np.fft.ifft2(np.fft.fft2(x) * gf))
     out = out / (0.2 + np.sqrt(np.abs(np.fft.ifft2(np.fft.fft2(out**2) * gf))))
     ref = out[w:-w, w:-w]
-    np.testing.assert_allclose(np.asarray(gist.prefilter(CFG, jnp.asarray(im))), ref, atol=1e-10)
+    pre = jax.jit(gist.prefilter, static_argnums=0)
+    np.testing.assert_allclose(np.asarray(pre(CFG, jnp.asarray(im))), ref, atol=1e-10)
     np.testing.assert_allclose(gist.prefilter_cv(CFG, im), ref, atol=1e-10)
 
 

@@ -198,13 +198,14 @@ def test_composed_lm_loop_on_measured_arm(arm):
     xd = jnp.array([-3.0, 4.0])
     h = 1e-4
     q0 = jnp.array([0.3, 0.9, 0.9])
+    trial = jax.jit(lambda s, x_probe: lm.propose(s, lm.fd_jacobian(xd - s.r, x_probe, h)))
+    accept = jax.jit(lm.accept)
     s = lm.init(q0, xd - A.fk(arm, q0))
     n_accepted = 0
-    for _ in range(30):
+    for _ in range(30):  # the arm moves n times (probes), then once (trial)
         x_probe = jnp.stack([A.fk(arm, p) for p in lm.fd_probes(s.q, h)])
-        J = lm.fd_jacobian(xd - s.r, x_probe, h)
-        q_t = lm.propose(s, J)
-        s, ok = lm.accept(s, q_t, xd - A.fk(arm, q_t))
+        q_t = trial(s, x_probe)
+        s, ok = accept(s, q_t, xd - A.fk(arm, q_t))
         n_accepted += int(ok)
         if float(s.cost) < 1e-16:
             break

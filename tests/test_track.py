@@ -47,6 +47,9 @@ def _dense_reference(lay, n_per_tile=4000):
     return np.concatenate(pts)
 
 
+_locate_many = jax.jit(jax.vmap(track.locate, (None, 0)))
+
+
 @pytest.mark.parametrize("name", sorted(track.layouts))
 def test_layouts_build_closed_uniform_loops(name):
     lay = track.layouts[name]
@@ -73,8 +76,7 @@ def test_layouts_build_closed_uniform_loops(name):
     np.testing.assert_allclose(np.abs(k[c >= 0]), 1 / 0.5)
     assert np.all(k[c < 0] == 0)
     # every sample lies on the independently walked centreline
-    ref = _dense_reference(lay)
-    d = np.min(np.linalg.norm(p[::16, None, :] - ref[None], axis=-1), axis=1)
+    d, _ = scipy.spatial.cKDTree(_dense_reference(lay)).query(p)
     assert d.max() < 2e-3
 
 
@@ -94,7 +96,7 @@ def test_reversed_layout_drives_the_same_circuit_backwards():
         assert rev.reversed() == lay
         a, b = track.build(lay), track.build(rev)
         assert float(a.length) == pytest.approx(float(b.length))
-        cte, _, idx = jax.vmap(lambda xy: track.locate(a, xy))(b.points)
+        cte, _, idx = _locate_many(a, b.points)
         assert float(jnp.max(jnp.abs(cte))) < 1e-3
         # tangents point the other way
         dots = jnp.sum(a.tangents[idx] * b.tangents, axis=1)
@@ -131,8 +133,8 @@ def test_locate_matches_dense_reference(chapter):
     rng = np.random.default_rng(1)
     s = rng.uniform(0, float(chapter.length), 200)
     off = rng.uniform(-0.3, 0.3, 200)
-    xy = np.asarray(jax.vmap(lambda a, o: track.pose_at(chapter, a, o))(s, off))[:, :2]
-    cte, s_hat, idx = jax.vmap(lambda p: track.locate(chapter, p))(xy)
+    xy = np.asarray(jax.jit(jax.vmap(track.pose_at, (None, 0, 0)))(chapter, s, off))[:, :2]
+    cte, s_hat, idx = _locate_many(chapter, xy)
     dist, j = scipy.spatial.cKDTree(ref).query(xy)
     tangent = np.roll(ref, -1, 0)[j] - ref[j]
     rel = xy - ref[j]
@@ -157,6 +159,12 @@ def test_locate_sign_convention_left_positive(chapter):
     assert float(cte) == pytest.approx(0.1, abs=1e-9)
 
 
+def _sample(g, img, xy):
+    """Nearest texture pixel values at world points."""
+    uv = np.round(track.world_to_pixel(g, xy)).astype(int)
+    return img[uv[:, 1], uv[:, 0]].astype(float)
+
+
 def test_texture_indoor_draws_road_lines_and_markers(chapter, textures):
     g = textures[("indoor", "a")]
     assert g.image.dtype == np.uint8 and g.image.ndim == 2
@@ -166,15 +174,12 @@ def test_texture_indoor_draws_road_lines_and_markers(chapter, textures):
     assert (left, top) == (-2.0, 8.0) and right - left == pytest.approx(w / g.px_per_m)
     pts = np.asarray(chapter.points, float)[::37]
     nrm = np.asarray(chapter.tangents, float)[::37] @ np.array([[0, 1], [-1, 0]])
-    sample = lambda img, xy: img[tuple(np.round(track.world_to_pixel(g, xy)[..., ::-1]).astype(int).T)]  # noqa: E731
-    road = sample(g.image, pts).astype(float)
-    line = sample(g.image, pts + 0.235 * nrm).astype(float)
-    carpet = sample(g.image, pts + 0.6 * nrm).astype(float)
+    road, line, carpet = (_sample(g, g.image, pts + o * nrm) for o in (0.0, 0.235, 0.6))
     assert road.mean() < 80 and line.mean() > 190 and 80 < np.median(carpet) < 140
     # the changed markers differ only off the road
     gb = textures[("indoor", "b")]
     diff = g.image.astype(int) != gb.image.astype(int)
-    on_road = sample(diff.astype(np.uint8), pts)
+    on_road = _sample(g, diff, pts)
     assert diff.mean() > 0.001 and on_road.sum() == 0
 
 
@@ -182,8 +187,7 @@ def test_texture_outdoor_and_seeds(chapter, textures):
     g = textures[("outdoor", "a")]
     pts = np.asarray(chapter.points, float)[::37]
     nrm = np.asarray(chapter.tangents, float)[::37] @ np.array([[0, 1], [-1, 0]])
-    sample = lambda xy: g.image[tuple(np.round(track.world_to_pixel(g, xy)[..., ::-1]).astype(int).T)]  # noqa: E731
-    road, edge, grass = (sample(pts + o * nrm).astype(float) for o in (0.0, 0.235, 0.6))
+    road, edge, grass = (_sample(g, g.image, pts + o * nrm) for o in (0.0, 0.235, 0.6))
     assert road.mean() > grass.mean() + 30  # light gravel between darker grass
     assert edge.mean() < 190  # no white edge lines outdoors
     a = track.texture(chapter, "indoor", "a", px_per_m=100, seed=0)

@@ -119,7 +119,7 @@ def phase_metrics(rec: dict, *, dt: float, lane_width: float, name: str = "", se
         "phase": name,
         "seed": seed,
         "demo_s": r * dt,
-        "demo_corners": int(corners[r - 1]) if r > 0 else 0,
+        "demo_corners": int(corners[min(r, T - 1)]) if r > 0 else 0,
         "demo_laps": float(progress[min(r, T - 1)] - progress[0]) if r > 0 else 0.0,
         "auto_s": auto_s,
         "laps": laps,

@@ -96,12 +96,12 @@ def steering(cfg, res, path, seed: int = 0, phases=None, t_max=None):
             if m != AUTONOMOUS:
                 ax.axvspan(t[a], t[min(b, T - 1)], color="tab:blue" if m == MANUAL else "0.6",
                            alpha=0.12, lw=0)
+        ax.plot(t[sel], rec["u_exec"][seed][sel], color="0.15", lw=2.4, alpha=0.3,
+                label="executed")
         ax.plot(t[sel], rec["u_teacher"][seed][sel], color="tab:blue", lw=0.8,
                 label="manual (teacher)")
         pv = np.where(rec["pred_valid"][seed], rec["u_pred"][seed], np.nan)
         ax.plot(t[sel], pv[sel], color="tab:green", lw=0.8, label="predicted")
-        ax.plot(t[sel], rec["u_exec"][seed][sel], color="tab:red", lw=0.6, ls=":",
-                label="executed")
         ax.set_ylim(-1.1, 1.1)
         ax.set_ylabel("steering (-1 right)")
         ax.set_title(f"{name}: shaded blue = manual, grey = correction", fontsize=9)

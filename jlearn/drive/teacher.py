@@ -44,6 +44,12 @@ class TeacherConfig:
             if not ok:
                 raise ValueError(f"TeacherConfig.{name} is out of range: {getattr(self, name)!r}")
 
+    @classmethod
+    def for_car(cls, car_cfg, **kw) -> "TeacherConfig":
+        """A teacher whose wheelbase, steering lock and period are the car's."""
+        return cls(wheelbase=car_cfg.wheelbase, max_steer_deg=car_cfg.max_steer_deg,
+                   dt=car_cfg.dt, **kw)
+
     @property
     def lag_frames(self) -> int:
         """The lag in whole periods."""

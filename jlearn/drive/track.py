@@ -414,7 +414,8 @@ def texture(trk: Track, look: str = "indoor", markers: str = "a", px_per_m: floa
         dist = cv2.distanceTransform(centre, cv2.DIST_L2, 5) / px_per_m
         edge = hw + 0.025 * _blotches(rng, (h, w), 0.15 * px_per_m)
         road = np.clip((edge - dist) * px_per_m / 3.0 + 0.5, 0.0, 1.0)
-        gravel = 150.0 + 16.0 * _noise(rng, (h, w), 1.0) + 8.0 * _blotches(rng, (h, w), 0.3 * px_per_m)
+        gravel = (150.0 + 16.0 * _noise(rng, (h, w), 1.0)
+                  + 8.0 * _blotches(rng, (h, w), 0.3 * px_per_m))
         img = grass * (1 - road) + gravel * road
     img = np.clip(np.round(img), 0, 255).astype(np.uint8)
     return Ground(image=img, px_per_m=float(px_per_m), origin=(float(x0), float(y1)), fill=fill)

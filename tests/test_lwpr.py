@@ -1,0 +1,529 @@
+"""Tests of jlearn.lwpr against the float64 NumPy reference (tests/lwpr_reference.py),
+finite differences and the figures of docs/lwpr-algorithm.md."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import sys
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jlearn import datasets as ds
+from jlearn import lwpr
+
+sys.path.insert(0, os.path.dirname(__file__))
+from lwpr_reference import RefLWPR  # noqa: E402
+
+# ---------------------------------------------------------------------------
+# Shared compiled functions (one compile per config and shape for the module)
+# ---------------------------------------------------------------------------
+
+fit_j = jax.jit(lwpr.fit, static_argnums=0)
+update_j = jax.jit(lwpr.update, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def stream_j(cfg, state, X, Y):
+    """fit that also returns the y_pred of every update."""
+
+    def step(st, xy):
+        return lwpr.update(cfg, st, xy[0], xy[1])
+
+    return jax.lax.scan(step, state, (X, Y))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def probe_j(cfg, state, X):
+    """Predictions, confidences and Jacobians at the rows of X."""
+    y, c = jax.vmap(lambda x: lwpr.predict(cfg, state, x))(X)
+    yj, J = jax.vmap(lambda x: lwpr.jacobian(cfg, state, x))(X)
+    return y, c, yj, J
+
+
+def rel(a, b):
+    """Normwise relative difference max|a - b| / max|b|."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+# ---------------------------------------------------------------------------
+# Reference cases: short streams of the doc's demos
+# ---------------------------------------------------------------------------
+
+CROSS_FULL = dict(n_in=2, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False,
+                  meta=True, meta_rate=250.0)
+CROSS_DIAG = dict(n_in=2, init_D=50.0, init_alpha=250.0, w_gen=0.2, diag_only=True)
+D25 = dict(n_in=25, init_D=0.25, init_alpha=250.0, w_gen=0.2, w_prune=0.7,
+           diag_only=False, meta=True)
+
+
+def _case(name):
+    """(kwargs, training stream X, Y, test inputs) of a named case."""
+    rng = np.random.default_rng(zlib.crc32(name.removesuffix("_cap").encode()))
+    if name == "1d":
+        kw = dict(n_in=1, init_D=20.0, init_alpha=40.0, penalty=1e-4, diag_only=True)
+        X, Y = ds.sine_1d(rng, 300)
+        Xt = rng.uniform(0.0, 10.0, (40, 1))
+        ep = 2
+    elif name == "cross_full_meta":
+        kw = CROSS_FULL
+        X, Y = ds.cross_2d(rng, 300)
+        Xt = rng.uniform(-1, 1, (40, 2))
+        ep = 2
+    elif name == "cross_diag_prune":
+        kw = dict(CROSS_DIAG, w_prune=0.5)
+        X, Y = ds.cross_2d(rng, 300)
+        Xt = rng.uniform(-1, 1, (40, 2))
+        ep = 2
+    elif name == "cross_diag_meta_bisquare":
+        kw = dict(CROSS_DIAG, meta=True, kernel="bisquare", init_D=20.0)
+        X, Y = ds.cross_2d(rng, 300)
+        Xt = rng.uniform(-1, 1, (40, 2))
+        ep = 2
+    elif name == "map3_norm":
+        kw = dict(n_in=2, n_out=3, init_D=100.0, init_alpha=50.0, diag_only=True,
+                  norm_in=(2.0, 0.5), norm_out=(2.0, 2.0, 1.0))
+        X, Y = ds.map_2d_3d(rng, 300)
+        X = X * np.array([2.0, 0.5])
+        Xt = rng.uniform(-1, 1, (40, 2)) * np.array([2.0, 0.5])
+        ep = 2
+    elif name == "25d":
+        kw = D25
+        X, Y, A = ds.cross_25d(rng, 150)
+        Xt = rng.uniform(-1, 1, (40, 2)) @ A.T
+        ep = 1
+    elif name in ("4d_proj", "4d_proj_cap"):
+        # A wide RF on anisotropic inputs: PLS needs more than 2 projections.
+        kw = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False)
+        if name == "4d_proj_cap":
+            kw = dict(kw, max_proj=2)
+        X = rng.uniform(-1, 1, (800, 4)) * np.array([1.0, 0.5, 0.25, 0.1])
+        Y = (X.sum(axis=1) + 0.001 * rng.standard_normal(800))[:, None]
+        Xt = rng.uniform(-1, 1, (40, 4)) * np.array([1.0, 0.5, 0.25, 0.1])
+        ep = 1
+    else:
+        raise KeyError(name)
+    Xs, Ys = ds.epochs(rng, X, Y, ep)
+    return kw, Xs, Ys, Xt
+
+
+@functools.lru_cache(maxsize=None)
+def _run_case(name, max_rfs=64):
+    """Run the reference and jlearn on the same stream (cached per module)."""
+    kw, Xs, Ys, Xt = _case(name)
+    ref = RefLWPR(**kw)
+    ref_pred = np.stack([ref.update(x, y) for x, y in zip(Xs, Ys)])
+    cfg = lwpr.LWPRConfig(max_rfs=max_rfs, **kw)
+    st, pred = stream_j(cfg, lwpr.init(cfg), Xs, Ys)
+    return cfg, ref, ref_pred, st, np.asarray(pred), Xt
+
+
+REF_CASES = ["1d", "cross_full_meta", "cross_diag_prune", "cross_diag_meta_bisquare",
+             "map3_norm", "25d", "4d_proj", "4d_proj_cap"]
+
+
+@pytest.mark.parametrize("name", REF_CASES)
+def test_matches_reference(name):
+    cfg, ref, ref_pred, st, pred, Xt = _run_case(name)
+    np.testing.assert_array_equal(np.asarray(lwpr.num_rfs(st)), ref.num_rfs())
+    assert int(lwpr.num_rfs(st).min()) > 0
+    np.testing.assert_array_equal(np.asarray(st.n_pruned), ref.n_pruned)
+    np.testing.assert_array_equal(np.asarray(st.n_proj_overflow), ref.n_proj_overflow)
+    assert rel(pred, ref_pred) < 1e-8
+    y, c, yj, J = probe_j(cfg, st, jnp.asarray(Xt))
+    ry = np.stack([ref.predict(x)[0] for x in Xt])
+    rc = np.stack([ref.predict(x)[1] for x in Xt])
+    rJ = np.stack([ref.jacobian(x)[1] for x in Xt])
+    assert rel(y, ry) < 1e-8
+    assert rel(yj, ry) < 1e-8
+    assert rel(J, rJ) < 1e-8
+    finite = rc < 1e19
+    np.testing.assert_array_equal(np.asarray(c) < 1e19, finite)
+    # conf = sqrt(|sum w sigma2 + sum w yhat^2 - (sum w yhat) y|) / sum w cancels
+    # digits (a variance from raw second moments): 1e-6 rather than 1e-8.
+    assert rel(np.asarray(c)[finite], rc[finite]) < 1e-6
+    # Number of projections per RF, as a multiset (slot order may differ).
+    for o in range(cfg.n_out):
+        nr = np.sort(np.asarray(st.rfs.n_reg[o])[np.asarray(st.rfs.active[o])])
+        np.testing.assert_array_equal(nr, np.sort([len(r.proj) for r in ref.subs[o]]))
+
+
+def test_cases_exercise_their_features():
+    """The reference cases reach pruning, projection adding and its cap."""
+    assert int(_run_case("cross_diag_prune")[3].n_pruned[0]) > 0
+    st = _run_case("4d_proj")[3]
+    assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) >= 3
+    st = _run_case("4d_proj_cap")[3]
+    assert int(st.n_proj_overflow[0]) > 0
+    assert int(jnp.max(st.rfs.n_reg)) <= 2
+
+
+@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm", "4d_proj"])
+def test_jacobian_central_differences(name):
+    cfg, _, _, st, _, Xt = _run_case(name)
+    X = np.asarray(Xt[:8])
+    n = cfg.n_in
+    h = 1e-6 * np.asarray(cfg.norm_in_vector())
+    shifts = np.concatenate([X[:, None, :] + np.diag(h)[None], X[:, None, :] - np.diag(h)[None]],
+                            axis=1).reshape(-1, n)
+    yy, _, _, _ = probe_j(cfg, st, jnp.asarray(np.concatenate([X, shifts[: 8 * n * 2]])))
+    yy = np.asarray(yy)[8:].reshape(8, 2, n, cfg.n_out)
+    fd = (yy[:, 0] - yy[:, 1]) / (2 * h[None, :, None])  # (8, n_in, n_out)
+    _, _, _, J = probe_j(cfg, st, jnp.asarray(X))
+    assert rel(np.asarray(J), np.swapaxes(fd, 1, 2)) < 1e-6
+    assert np.max(np.abs(np.asarray(J))) > 1e-3
+
+
+# ---------------------------------------------------------------------------
+# The doc's figures
+# ---------------------------------------------------------------------------
+
+
+def _cross_stream(seed):
+    rng = np.random.default_rng(seed)
+    X, Y = ds.cross_2d(rng, 500)
+    return ds.epochs(rng, X, Y, 20)
+
+
+@functools.lru_cache(maxsize=None)
+def _cross_fit(seed=0):
+    cfg = lwpr.LWPRConfig(max_rfs=64, **CROSS_FULL)
+    Xs, Ys = _cross_stream(seed)
+    return cfg, fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+
+
+def test_cross_figure():
+    cfg, st = _cross_fit()
+    G, T = ds.cross_grid()
+    y, _, _, _ = probe_j(cfg, st, jnp.asarray(G))
+    nm = ds.nmse(y, T)[0]
+    k = int(lwpr.num_rfs(st)[0])
+    assert nm <= 0.05, nm
+    assert 30 <= k <= 60, k
+    assert int(st.n_overflow[0]) == 0 and int(st.n_skipped) == 0
+    assert int(st.n_updates) == 10000
+
+
+def test_float32_cross_close_to_float64():
+    cfg, st64 = _cross_fit()
+    G, _ = ds.cross_grid()
+    y64 = np.asarray(probe_j(cfg, st64, jnp.asarray(G))[0])
+    Xs, Ys = _cross_stream(0)
+    with jax.enable_x64(False):
+        st32 = fit_j(cfg, lwpr.init(cfg), Xs.astype(np.float32), Ys.astype(np.float32))
+        assert st32.rfs.M.dtype == jnp.float32
+        y32 = np.asarray(probe_j(cfg, st32, jnp.asarray(G, jnp.float32))[0])
+        n32 = int(lwpr.num_rfs(st32)[0])
+    assert y32.dtype == np.float32
+    assert abs(n32 - int(lwpr.num_rfs(st64)[0])) <= 2
+    err = np.sqrt(np.mean((y32 - y64) ** 2)) / np.sqrt(np.mean(y64 ** 2))
+    assert err < 1e-3, err
+
+
+@pytest.mark.slow
+def test_cross_diag_figure():
+    cfg = lwpr.LWPRConfig(max_rfs=96, **CROSS_DIAG)
+    Xs, Ys = _cross_stream(1)
+    st = fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+    G, T = ds.cross_grid()
+    nm = ds.nmse(probe_j(cfg, st, jnp.asarray(G))[0], T)[0]
+    assert nm <= 0.05, nm
+    assert 35 <= int(lwpr.num_rfs(st)[0]) <= 70
+
+
+@pytest.mark.slow
+def test_25d_figure():
+    rng = np.random.default_rng(0)
+    X, Y, A = ds.cross_25d(rng)
+    Xs, Ys = ds.epochs(rng, X, Y, 25)
+    cfg = lwpr.LWPRConfig(max_rfs=96, **D25)
+    st = fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+    G, T = ds.cross_grid()
+    nm = ds.nmse(probe_j(cfg, st, jnp.asarray(G @ A.T))[0], T)[0]
+    assert nm <= 0.07, nm
+    assert int(st.n_overflow[0]) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["cross_full", "cross_diag", "1d"])
+def test_full_demo_matches_reference(name):
+    rng = np.random.default_rng(3)
+    if name == "1d":
+        kw = dict(n_in=1, init_D=20.0, init_alpha=40.0, penalty=1e-4, diag_only=True)
+        X, Y = ds.sine_1d(rng, 500)
+        Xt = np.linspace(0, 10, 50)[:, None]
+    else:
+        kw = CROSS_FULL if name == "cross_full" else CROSS_DIAG
+        X, Y = ds.cross_2d(rng, 500)
+        Xt = ds.cross_grid(0.2)[0]
+    Xs, Ys = ds.epochs(rng, X, Y, 20)
+    ref = RefLWPR(**kw)
+    for x, y in zip(Xs, Ys):
+        ref.update(x, y)
+    cfg = lwpr.LWPRConfig(max_rfs=96, **kw)
+    st = fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+    np.testing.assert_array_equal(np.asarray(lwpr.num_rfs(st)), ref.num_rfs())
+    y, _, _, J = probe_j(cfg, st, jnp.asarray(Xt))
+    assert rel(y, np.stack([ref.predict(x)[0] for x in Xt])) < 1e-8
+    assert rel(J, np.stack([ref.jacobian(x)[1] for x in Xt])) < 1e-8
+
+
+@pytest.mark.slow
+def test_25d_demo_matches_reference():
+    rng = np.random.default_rng(4)
+    X, Y, A = ds.cross_25d(rng, 500)
+    Xs, Ys = ds.epochs(rng, X, Y, 3)
+    ref = RefLWPR(**D25)
+    for x, y in zip(Xs, Ys):
+        ref.update(x, y)
+    cfg = lwpr.LWPRConfig(max_rfs=96, **D25)
+    st = fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+    np.testing.assert_array_equal(np.asarray(lwpr.num_rfs(st)), ref.num_rfs())
+    Xt = ds.cross_grid(0.2)[0] @ A.T
+    y, _, _, J = probe_j(cfg, st, jnp.asarray(Xt))
+    assert rel(y, np.stack([ref.predict(x)[0] for x in Xt])) < 1e-8
+    assert rel(J, np.stack([ref.jacobian(x)[1] for x in Xt])) < 1e-8
+
+
+# ---------------------------------------------------------------------------
+# Transformations: jit, vmap
+# ---------------------------------------------------------------------------
+
+
+def _tree_rel(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    return max(rel(x, y) if np.asarray(y).dtype.kind == "f" else
+               float(np.any(np.asarray(x) != np.asarray(y))) for x, y in zip(la, lb))
+
+
+def test_jit_equals_eager():
+    cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
+    kw, Xs, Ys, _ = _case("cross_full_meta")
+    se, sj = st, st
+    for x, y in zip(Xs[:12], Ys[:12]):
+        se, pe = lwpr.update(cfg, se, x, y)
+        sj, pj = update_j(cfg, sj, x, y)
+        assert rel(pe, pj) < 1e-12
+    assert _tree_rel(se, sj) < 1e-12
+    x = Xt[0]
+    for f in (lwpr.predict, lwpr.jacobian):
+        a = f(cfg, st, x)
+        b = jax.jit(f, static_argnums=0)(cfg, st, x)
+        assert _tree_rel(a, b) < 1e-12
+    np.testing.assert_allclose(lwpr.activations(cfg, st, x),
+                               jax.jit(lwpr.activations, static_argnums=0)(cfg, st, x),
+                               rtol=1e-12)
+
+
+def test_vmap_equals_separate_runs():
+    cfg = lwpr.LWPRConfig(max_rfs=64, **CROSS_FULL)
+    _, Xs0, _, _ = _case("cross_full_meta")
+    T = Xs0.shape[0]
+    streams = []
+    for i in range(16):
+        rng = np.random.default_rng(100 + i)
+        X, Y = ds.cross_2d(rng, T // 2)
+        streams.append(ds.epochs(rng, X, Y, 2))
+    XB = np.stack([s[0] for s in streams])
+    YB = np.stack([s[1] for s in streams])
+    sb = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))(XB, YB)
+    ks = []
+    for i in range(16):
+        si = fit_j(cfg, lwpr.init(cfg), XB[i], YB[i])
+        sbi = jax.tree_util.tree_map(lambda a: a[i], sb)
+        assert _tree_rel(sbi, si) < 1e-9
+        ks.append(int(lwpr.num_rfs(si)[0]))
+    assert len(set(ks)) > 1  # the 16 models differ
+
+
+# ---------------------------------------------------------------------------
+# Robustness: bad configs, NaN samples, capacity, masking, persistence
+# ---------------------------------------------------------------------------
+
+BAD = [
+    (dict(n_in=0), "n_in"),
+    (dict(n_in=2.0), "n_in"),
+    (dict(n_in=2, n_out=0), "n_out"),
+    (dict(n_in=2, max_rfs=0), "max_rfs"),
+    (dict(n_in=2, init_D=-1.0), "init_D"),
+    (dict(n_in=2, init_D=((1.0, 2.0), (2.0, 1.0)), diag_only=False), "init_D"),
+    (dict(n_in=2, init_D=((1.0, 0.5), (0.0, 1.0)), diag_only=False), "init_D"),
+    (dict(n_in=2, init_D=(1.0, 2.0, 3.0)), "init_D"),
+    (dict(n_in=2, init_D=((2.0, 0.5), (0.5, 2.0))), "init_D"),  # diag_only needs diagonal
+    (dict(n_in=2, init_alpha=(1.0, -1.0)), "init_alpha"),
+    (dict(n_in=2, w_gen=0.0), "w_gen"),
+    (dict(n_in=2, w_gen=1.0), "w_gen"),
+    (dict(n_in=2, w_prune=0.0), "w_prune"),
+    (dict(n_in=2, norm_in=(1.0, 2.0, 3.0)), "norm_in"),
+    (dict(n_in=2, norm_in=0.0), "norm_in"),
+    (dict(n_in=2, n_out=2, norm_out=(1.0, 2.0, 3.0)), "norm_out"),
+    (dict(n_in=2, kernel="triangle"), "kernel"),
+    (dict(n_in=3, max_proj=4), "max_proj"),
+    (dict(n_in=3, max_proj=1), "max_proj"),
+    (dict(n_in=2, init_lambda=1.5), "init_lambda"),
+    (dict(n_in=2, init_S2=0.0), "init_S2"),
+    (dict(n_in=2, meta="yes"), "meta"),
+]
+
+
+@pytest.mark.parametrize("kw,field", BAD)
+def test_bad_config_raises(kw, field):
+    with pytest.raises(ValueError, match=field) as ei:
+        lwpr.LWPRConfig(**kw)
+    assert repr(kw[field])[:6] in str(ei.value) or str(kw[field])[:6] in str(ei.value)
+
+
+def test_config_hashable_and_canonical():
+    a = lwpr.LWPRConfig(n_in=2, init_D=[[25.0, 0.0], [0.0, 25.0]], diag_only=False,
+                        norm_in=[1.0, 2.0])
+    b = lwpr.LWPRConfig(n_in=2, init_D=((25.0, 0.0), (0.0, 25.0)), diag_only=False,
+                        norm_in=(1.0, 2.0))
+    assert a == b and hash(a) == hash(b)
+    assert dataclasses.replace(a, meta=True) != a
+    c = lwpr.LWPRConfig(n_in=3, init_D=(1.0, 4.0, 9.0), init_alpha=np.ones(3))
+    np.testing.assert_allclose(c.init_M_matrix(), np.diag([1.0, 2.0, 3.0]))
+    d = lwpr.LWPRConfig(n_in=2, init_D=((4.0, 1.0), (1.0, 3.0)), diag_only=False)
+    M = d.init_M_matrix()
+    np.testing.assert_allclose(M.T @ M, d.init_D_matrix(), rtol=1e-14)
+    assert M[1, 0] == 0.0
+
+
+@pytest.mark.parametrize("bad", ["x_nan", "y_nan", "x_inf"])
+def test_non_finite_sample_skipped(bad):
+    cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
+    x, y = np.array([0.1, -0.2]), np.array([0.5])
+    if bad == "x_nan":
+        x[0] = np.nan
+    elif bad == "y_nan":
+        y[0] = np.nan
+    else:
+        x[1] = np.inf
+    s2, p = update_j(cfg, st, x, y)
+    assert int(s2.n_skipped) == int(st.n_skipped) + 1
+    assert int(s2.n_updates) == int(st.n_updates)
+    np.testing.assert_array_equal(np.asarray(p), 0.0)
+    for a, b in zip(jax.tree_util.tree_leaves(s2.rfs), jax.tree_util.tree_leaves(st.rfs)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    s3, _ = update_j(cfg, s2, np.array([0.1, -0.2]), np.array([0.5]))
+    assert int(s3.n_updates) == int(st.n_updates) + 1
+    assert np.all(np.isfinite(np.asarray(probe_j(cfg, s3, jnp.asarray(Xt))[0])))
+
+
+def test_capacity_overflow_counted():
+    kw = CROSS_DIAG
+    rng = np.random.default_rng(5)
+    X, Y = ds.cross_2d(rng, 120)
+    ref = RefLWPR(max_rfs=6, **kw)
+    for x, y in zip(X, Y):
+        ref.update(x, y)
+    cfg = lwpr.LWPRConfig(max_rfs=6, **kw)
+    st = fit_j(cfg, lwpr.init(cfg), X, Y)
+    assert int(lwpr.num_rfs(st)[0]) == 6
+    assert int(st.n_overflow[0]) == ref.n_overflow[0] > 0
+    Xt = rng.uniform(-1, 1, (20, 2))
+    y, _, _, J = probe_j(cfg, st, jnp.asarray(Xt))
+    assert rel(y, np.stack([ref.predict(x)[0] for x in Xt])) < 1e-8
+
+
+def _poison(st):
+    """Fill every inactive slot with garbage (NaN floats, large ints)."""
+    act = st.rfs.active
+
+    def p(a):
+        if a.dtype == jnp.bool_:
+            return a
+        m = act.reshape(act.shape + (1,) * (a.ndim - act.ndim))
+        bad = jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else 1
+        return jnp.where(m, a, bad)
+
+    rfs = jax.tree_util.tree_map(p, st.rfs)
+    return st._replace(rfs=rfs._replace(trustworthy=jnp.where(act, rfs.trustworthy, True)))
+
+
+def test_inactive_slots_contribute_nothing():
+    cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
+    kw, Xs, Ys, _ = _case("cross_full_meta")
+    assert int(lwpr.num_rfs(st)[0]) < cfg.max_rfs
+    bad = _poison(st)
+    a = probe_j(cfg, st, jnp.asarray(Xt))
+    b = probe_j(cfg, bad, jnp.asarray(Xt))
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    # Learn on from both; far-away samples create RFs in poisoned slots.
+    Xn = np.concatenate([Xs[:20], np.array([[3.0, 3.0], [-3.0, 3.0]])])
+    Yn = np.concatenate([Ys[:20], np.array([[0.0], [0.0]])])
+    sa, pa = stream_j(cfg, st, Xn, Yn)
+    sb, pb = stream_j(cfg, bad, Xn, Yn)
+    np.testing.assert_array_equal(np.asarray(pa), np.asarray(pb))
+    assert int(lwpr.num_rfs(sb)[0]) == int(lwpr.num_rfs(st)[0]) + 2
+    act = np.asarray(sa.rfs.active)
+    np.testing.assert_array_equal(act, np.asarray(sb.rfs.active))
+    for u, v in zip(jax.tree_util.tree_leaves(sa.rfs), jax.tree_util.tree_leaves(sb.rfs)):
+        np.testing.assert_array_equal(np.asarray(u)[act], np.asarray(v)[act])
+    a = probe_j(cfg, sa, jnp.asarray(Xt))
+    b = probe_j(cfg, sb, jnp.asarray(Xt))
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+def test_activations_and_log_activations():
+    cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
+    x = jnp.asarray(Xt[3])
+    w = np.asarray(lwpr.activations(cfg, st, x))
+    lw = np.asarray(lwpr.log_activations(cfg, st, x))
+    act = np.asarray(st.rfs.active)
+    assert w.shape == (1, cfg.max_rfs)
+    np.testing.assert_array_equal(w[~act], 0.0)
+    assert np.all(np.isneginf(lw[~act]))
+    np.testing.assert_allclose(np.exp(lw[act]), w[act], rtol=1e-12)
+    # By hand for the most active RF: w = exp(-(x-c)^T D (x-c) / 2).
+    k = int(np.argmax(w[0]))
+    d = np.asarray(x) - np.asarray(st.rfs.c[0, k])
+    np.testing.assert_allclose(w[0, k], np.exp(-0.5 * d @ np.asarray(st.rfs.D[0, k]) @ d),
+                               rtol=1e-12)
+    trusted = np.asarray(lwpr.activations(cfg, st, x, trusted_only=True))
+    untrusted = act & ~np.asarray(st.rfs.trustworthy)
+    np.testing.assert_array_equal(trusted[untrusted], 0.0)
+    # Far from every RF: w underflows to 0 but log w stays finite and smooth.
+    far = jnp.array([40.0, -35.0])
+    assert np.all(np.asarray(lwpr.activations(cfg, st, far))[act] == 0.0)
+    lf = np.asarray(lwpr.log_activations(cfg, st, far))
+    assert np.all(np.isfinite(lf[act]))
+    g = jax.grad(lambda z: jnp.sum(jnp.where(jnp.asarray(act), lwpr.log_activations(
+        cfg, st, z), 0.0)))(far)
+    assert np.all(np.isfinite(np.asarray(g))) and np.max(np.abs(np.asarray(g))) > 0
+
+
+def test_empty_model_predicts_zero():
+    cfg = lwpr.LWPRConfig(max_rfs=64, **CROSS_FULL)
+    st = lwpr.init(cfg)
+    y, c, yj, J = probe_j(cfg, st, jnp.zeros((2, 2)))
+    np.testing.assert_array_equal(np.asarray(y), 0.0)
+    np.testing.assert_array_equal(np.asarray(c), 1e20)
+    np.testing.assert_array_equal(np.asarray(J), 0.0)
+    assert lwpr.num_rfs(st).tolist() == [0]
+
+
+def test_save_load_round_trip(tmp_path):
+    cfg, _, _, st, _, Xt = _run_case("map3_norm")
+    path = tmp_path / "model.npz"
+    lwpr.save(path, cfg, st)
+    cfg2, st2 = lwpr.load(path)
+    assert cfg2 == cfg and hash(cfg2) == hash(cfg)
+    la, lb = jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(st2)
+    assert len(la) == len(lb)
+    for a, b in zip(la, lb):
+        assert np.asarray(a).dtype == np.asarray(b).dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert type(st2) is lwpr.LWPRState
+    a = probe_j(cfg, st, jnp.asarray(Xt))
+    b = probe_j(cfg2, st2, jnp.asarray(Xt))
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))

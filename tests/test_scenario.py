@@ -1,0 +1,334 @@
+"""The driving scenario: operator state machine, metrics, corner counting,
+configuration checks, and the online loop end to end on a small track.
+
+The end-to-end run (module fixture, float32 like the experiment) is the
+scenario's own code path on the 3 x 3 m "small" layout with PCA to 32
+dimensions: teacher laps -> frozen PCA -> demonstration of six corners ->
+release -> one lap with learning off, which must need no intervention.
+"""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.distance import pdist
+
+from jlearn.drive import metrics, operator, scenario, track
+from jlearn.drive.operator import AUTONOMOUS as A
+from jlearn.drive.operator import CORRECTION as C
+from jlearn.drive.operator import MANUAL as M
+from jlearn.drive.scenario import DriveConfig, Phase
+
+# --------------------------------------------------------------------------
+# Operator
+# --------------------------------------------------------------------------
+
+
+def _run_operator(cfg, ct, demo_done, ready, dt=1.0, half=0.25, released=False):
+    st = operator.init(released)
+    modes, counts = [], []
+    step = jax.jit(lambda s, c, d, r: operator.step(cfg, s, cross_track=c, half_lane=half,
+                                                     dt=dt, demo_done=d, is_ready=r))
+    for c, d, r in zip(ct, demo_done, ready):
+        st = step(st, c, d, r)
+        modes.append(int(st.mode))
+        counts.append(int(st.interventions))
+    return modes, counts
+
+
+def _ref_operator(ct, demo_done, ready, thr, n_corr, released=False):
+    """Plain-Python operator: counts the frames spent in a correction."""
+    mode = A if released else M
+    spent, count, modes = 0, 0, []
+    for c, d, r in zip(ct, demo_done, ready):
+        if not released:
+            if d and r:
+                released, mode = True, A
+            else:
+                mode = M
+        if released:
+            if mode == A and abs(c) > thr:
+                mode, spent, count = C, 1, count + 1
+            elif mode == C:
+                if spent >= n_corr and abs(c) <= thr and r:
+                    mode = A
+                else:
+                    spent += 1
+        modes.append(mode)
+    return modes, count
+
+
+def test_operator_hand_checked_sequence():
+    cfg = operator.OperatorConfig(takeover_frac=0.6, correction_s=3.0)
+    thr_out = 0.2  # > 0.6 * 0.25 = 0.15
+    ct = [0, 0, 0, 0, 0, thr_out, 0, 0, 0, 0, thr_out, thr_out, thr_out, thr_out, 0, 0]
+    demo = [0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    ready = [1, 1, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    modes, counts = _run_operator(cfg, ct, demo, ready)
+    # frame 2: demo over but not ready -> manual; 3: released; 5: out -> correction
+    # for 3 frames (5, 6, 7), back at 8; 10: out again, 3 frames, then still out at
+    # 13 -> the correction goes on; in lane at 14 -> autonomous.
+    assert modes == [M, M, M, A, A, C, C, C, A, A, C, C, C, C, A, A]
+    assert counts[-1] == 2 and counts[5] == 1 and counts[4] == 0
+
+
+def test_operator_matches_reference_on_random_streams():
+    rng = np.random.default_rng(3)
+    cfg = operator.OperatorConfig(takeover_frac=0.6, correction_s=0.1)
+    dt = 1 / 30
+    n_corr = operator.correction_frames(cfg, dt)
+    assert n_corr == 3
+    for trial in range(3):
+        T = 120
+        ct = rng.normal(0, 0.12, T)
+        demo = np.arange(T) > 10
+        ready = rng.random(T) > 0.2
+        modes, counts = _run_operator(cfg, ct, demo, ready, dt=dt, released=trial == 2)
+        ref, n = _ref_operator(ct, demo, ready, 0.6 * 0.25, n_corr, released=trial == 2)
+        assert modes == ref
+        assert counts[-1] == n
+        assert n == metrics.count_interventions(modes)
+
+
+def test_readiness_and_init():
+    cfg = operator.OperatorConfig(w_cut=0.1, conf_max=0.5)
+    assert bool(operator.ready(cfg, 0.2, 0.1))
+    assert not bool(operator.ready(cfg, 0.05, 0.1))
+    assert not bool(operator.ready(cfg, 0.2, 1e20))
+    assert int(operator.init(True).mode) == A and int(operator.init(False).mode) == M
+
+
+# --------------------------------------------------------------------------
+# Metrics (hand-computed)
+# --------------------------------------------------------------------------
+
+
+def test_metric_functions_hand_computed():
+    assert metrics.count_interventions([M, M, A, A, C, C, A, C, A]) == 2
+    assert metrics.count_interventions([C, C, A], prev_mode=A) == 1
+    assert metrics.count_interventions([C, C, A]) == 0
+    assert metrics.autonomy_pct(2, 60.0) == pytest.approx(80.0)
+    assert metrics.autonomy_pct(0, 10.0) == pytest.approx(100.0)
+    assert math.isnan(metrics.autonomy_pct(0, 0.0))
+    prog = np.arange(26) * 0.1  # 0 .. 2.5 laps
+    mode = np.full(26, A)
+    mode[15] = C  # in lap [1, 2)
+    assert metrics.clean_laps(prog, mode) == 1
+    assert metrics.clean_laps(prog, np.full(26, A)) == 2
+    assert metrics.clean_laps(prog, np.full(26, A), start=6) == 1  # from 0.6: [0.6, 1.6) only
+    m, r, x = metrics.cross_track_stats([0.1, -0.2, 0.3], 0.5, select=[True, True, False])
+    assert (m, r, x) == pytest.approx((0.3, math.sqrt(0.1), 0.4))
+    assert metrics.steering_rms([0.1, 0.5, 0.0], [0.0, 0.2, 0.9], [1, 1, 0]) == \
+        pytest.approx(math.sqrt(0.05))
+    assert metrics.release_index([0, 0, 1, 1]) == 2 and metrics.release_index([0, 0]) == 2
+
+
+def test_phase_metrics_hand_computed():
+    rec = dict(
+        mode=np.array([M, M, M, M, A, A, C, C, A, A]),
+        released=np.array([0, 0, 0, 0, 1, 1, 1, 1, 1, 1], bool),
+        cross_track=np.array([0, 0, 0, 0, 0.05, -0.1, 0.2, 0.1, 0.0, 0.05]),
+        progress=np.arange(10) * 0.25,
+        corners=np.array([0, 0, 1, 1, 2, 2, 3, 3, 4, 4]),
+        u_teacher=np.zeros(10), u_pred=np.full(10, 0.1),
+        pred_valid=np.array([0, 0, 0, 1, 1, 1, 1, 1, 1, 1], bool),
+        n_rfs=np.array([1, 2, 3, 3, 3, 3, 4, 4, 4, 4]),
+    )
+    row = metrics.phase_metrics(rec, dt=0.5, lane_width=0.5, name="p")
+    assert row["demo_s"] == pytest.approx(2.0)
+    assert row["demo_corners"] == 2
+    assert row["demo_laps"] == pytest.approx(1.0)
+    assert row["auto_s"] == pytest.approx(3.0)
+    assert row["laps"] == pytest.approx(1.25)
+    assert row["interventions"] == 1
+    assert row["interventions_per_lap"] == pytest.approx(0.8)
+    assert row["autonomy_pct"] == pytest.approx(100 * (1 - 6.0 / 3.0))
+    assert row["clean_laps"] == 0  # [1, 2) has the correction
+    # autonomous frames after release: 4, 5, 8, 9 -> |ct| / 0.5 = 0.1, 0.2, 0, 0.1
+    assert row["ct_mean_lw"] == pytest.approx(0.1)
+    assert row["ct_rms_lw"] == pytest.approx(math.sqrt((0.01 + 0.04 + 0.01) / 4))
+    assert row["ct_max_lw"] == pytest.approx(0.2)
+    assert row["steer_rms"] == pytest.approx(0.1)
+    assert row["n_rfs"] == 4
+    md = metrics.to_markdown([row])
+    assert md.count("\n") == 3 and "| p |" in md
+    assert metrics.to_csv([row]).splitlines()[0].startswith("phase,seed,demo_s")
+
+
+# --------------------------------------------------------------------------
+# Corners and PCA facts
+# --------------------------------------------------------------------------
+
+
+def _bare_world(name="small"):
+    trk = track.build(track.layouts[name])
+    meta = track.GroundMeta(jnp.asarray(200.0), (jnp.asarray(0.0), jnp.asarray(0.0)),
+                            jnp.asarray(0.0))
+    return scenario.World(jnp.zeros((4, 4)), meta, trk, jnp.asarray(scenario.corner_ends(trk)))
+
+
+def test_corner_ends_closed_form():
+    w = _bare_world("small")  # S R S R S R S R: corners end at (k + 1) (1 + pi / 4)
+    ends = np.asarray(w.corner_end)
+    got = ends[~np.isnan(ends)]
+    L = float(w.trk.length)
+    want = np.array([(k + 1) * (1 + math.pi / 4) for k in range(4)]) % L
+    np.testing.assert_allclose(np.sort(got), np.sort(want), atol=2 * L / 2048)
+
+
+def test_corners_done_counts_crossings():
+    w = _bare_world("chapter")
+    L = float(w.trk.length)
+    ends = np.asarray(w.corner_end)
+    ends = ends[~np.isnan(ends)]
+    f = jax.jit(lambda s0, p: scenario.corners_done(w, s0, p))
+    for s0 in (0.0, 3.7, 17.9):
+        ps = np.linspace(0.0, 2.3 * L, 400)
+        # reference: count corner ends passed on a fine walk from s0
+        fine = np.linspace(0.0, ps[-1], 200001)
+        pos = s0 + fine
+        crossed = np.zeros_like(fine)
+        for e in ends:
+            k = np.floor((pos - e) / L)  # number of times e (mod L) lies in (s0, pos]
+            k0 = np.floor((s0 - e) / L)
+            crossed += k - k0
+        ref = np.interp(ps, fine, crossed)
+        got = np.array([int(f(s0, p)) for p in ps])
+        np.testing.assert_array_equal(got, np.floor(ref + 1e-9).astype(int))
+
+
+def test_median_sq_dist_matches_scipy():
+    Z = np.random.default_rng(0).normal(size=(101, 7))
+    assert scenario.median_sq_dist(Z) == pytest.approx(np.median(pdist(Z, "sqeuclidean")))
+
+
+# --------------------------------------------------------------------------
+# Bad configuration
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: DriveConfig(pca_dim=0), "pca_dim"),
+    (lambda: DriveConfig(pca_dim=4096), "pca_dim"),
+    (lambda: DriveConfig(layout="moon"), "layout"),
+    (lambda: DriveConfig(w_ref=1.5), "w_ref"),
+    (lambda: DriveConfig(max_rfs=0), "max_rfs"),
+    (lambda: DriveConfig.fast(max_proj=64), "max_proj"),
+    (lambda: DriveConfig(phases=()), "phases"),
+    (lambda: DriveConfig(phases=(Phase("a", 1.0), Phase("a", 2.0))), "phases"),
+    (lambda: DriveConfig(chunk=0), "chunk"),
+    (lambda: DriveConfig(teacher=scenario.teacher.TeacherConfig(dt=0.1)), "teacher"),
+    (lambda: Phase("p", laps=0.0), "laps"),
+    (lambda: Phase("p", laps=1.0, direction="up"), "direction"),
+    (lambda: Phase("p", laps=1.0, demo_corners=-1), "demo_corners"),
+    (lambda: Phase("p", laps=1.0, layout="moon"), "layout"),
+    (lambda: Phase("p", laps=1.0, markers="z"), "markers"),
+    (lambda: Phase("p", laps=1.0, place="there"), "place"),
+    (lambda: operator.OperatorConfig(takeover_frac=0.0), "takeover_frac"),
+    (lambda: operator.OperatorConfig(correction_s=-1.0), "correction_s"),
+])
+def test_bad_config_raises(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
+
+
+def test_bad_seed_count_raises():
+    with pytest.raises(ValueError, match="seeds"):
+        scenario.run_scenario(DriveConfig.fast(), seeds=0)
+
+
+# --------------------------------------------------------------------------
+# The online loop end to end (float32, small track)
+# --------------------------------------------------------------------------
+
+SMALL = DriveConfig.fast(
+    layout="small",
+    phases=(Phase("demo", laps=2.5, demo_corners=6), Phase("alone", laps=1.2, learn=False)),
+)
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    with jax.enable_x64(False):
+        res = scenario.run_scenario(SMALL, key=jax.random.PRNGKey(1))
+    return res
+
+
+def test_policy_drives_a_lap_alone_after_demonstration(small_run):
+    demo = {k: v[0] for k, v in small_run["phases"]["demo"].items()}
+    alone = {k: v[0] for k, v in small_run["phases"]["alone"].items()}
+    r = metrics.release_index(demo["released"])
+    assert r < demo["mode"].size, "the system never became ready to take over"
+    assert demo["corners"][r] >= 6
+    assert np.all(demo["mode"][:r] == M)
+    # learning off, the learnt policy alone: a whole lap, no intervention
+    assert np.all(alone["mode"] == A)
+    assert alone["progress"][-1] >= 1.0
+    half = float(small_run["worlds"]["alone"].trk.half_width)
+    assert np.max(np.abs(alone["cross_track"])) < SMALL.operator.takeover_frac * half
+    row = metrics.phase_metrics(alone, dt=SMALL.dt, lane_width=2 * half)
+    assert row["clean_laps"] >= 1 and row["interventions"] == 0
+
+
+def test_training_only_while_manual(small_run):
+    demo = small_run["phases"]["demo"]
+    alone = small_run["phases"]["alone"]
+    np.testing.assert_array_equal(demo["trained"], demo["mode"] != A)
+    assert not alone["trained"].any()
+    assert int(small_run["lwpr_state"].n_updates) == int(demo["trained"].sum())
+
+
+def test_pca_facts(small_run):
+    info = small_run["info"]
+    lcfg = small_run["lwpr_cfg"]
+    # a point at the median distance activates an RF with w = w_ref
+    assert math.exp(-0.5 * info["init_D"] * info["d2_med"]) == pytest.approx(SMALL.w_ref)
+    assert lcfg.norm_in == pytest.approx(info["norm_in"]) and lcfg.n_in == 32
+
+
+def _frame_inputs(small_run, seed):
+    world = small_run["worlds"]["alone"]
+    ph = SMALL.phases[1]
+    key = jax.random.PRNGKey(seed)
+    pose = scenario.start_pose(SMALL, world, key)
+    c = scenario.phase_carry(SMALL, ph, world, pose, small_run["lwpr_state"], key)
+    # manual frame (not released, learning on) so that the update runs too
+    c = c._replace(op=operator.init(False))
+    return world, c
+
+
+def test_jit_step_equals_eager_step(small_run):
+    with jax.enable_x64(False):
+        world, c = _frame_inputs(small_run, 5)
+        per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
+        args = (world, per, c, jnp.asarray(99, jnp.int32), jnp.asarray(True))
+        c1, r1 = jax.jit(scenario.frame, static_argnums=(0, 1))(SMALL, lcfg, *args)
+        with jax.disable_jit():
+            c2, r2 = scenario.frame(SMALL, lcfg, *args)
+    assert bool(r1["trained"]) and bool(r2["trained"])
+    for k in r1:
+        np.testing.assert_allclose(np.asarray(r1[k], float), np.asarray(r2[k], float),
+                                   rtol=2e-4, atol=2e-4, err_msg=k)
+    for a, b in zip(jax.tree_util.tree_leaves(c1), jax.tree_util.tree_leaves(c2)):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float),
+                                   rtol=2e-4, atol=2e-4)
+
+
+def test_vmapped_frames_equal_separate_frames(small_run):
+    with jax.enable_x64(False):
+        per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
+        w, ca = _frame_inputs(small_run, 6)
+        _, cb = _frame_inputs(small_run, 7)
+        d, learn = jnp.asarray(99, jnp.int32), jnp.asarray(True)
+        one = jax.jit(scenario.frame, static_argnums=(0, 1))
+        sep = [one(SMALL, lcfg, w, per, c, d, learn)[1] for c in (ca, cb)]
+        both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), ca, cb)
+        f = functools.partial(scenario.frame, SMALL, lcfg)
+        _, rb = jax.jit(jax.vmap(f, in_axes=(None, None, 0, None, None)))(w, per, both, d, learn)
+    for k in rb:
+        for i in range(2):
+            np.testing.assert_allclose(np.asarray(rb[k][i], float), np.asarray(sep[i][k], float),
+                                       rtol=2e-4, atol=2e-4, err_msg=k)

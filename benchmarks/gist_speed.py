@@ -10,6 +10,7 @@ Prints a Markdown table and writes results/bench/gist_speed_<platform>.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import functools
 import os
@@ -37,6 +38,18 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def command() -> str:
+    """The command line, with the taskset prefix when the process is pinned to some cores."""
+    cmd = " ".join(shlex.quote(a) for a in ["python"] + sys.argv)
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return cmd
+    if len(cpus) < (os.cpu_count() or len(cpus)):
+        cmd = f"taskset -c {','.join(map(str, cpus))} {cmd}"
+    return cmd
+
+
 def time_call(fn, repeats: int, min_seconds: float):
     """Per-call wall and process-CPU times (s): at least `repeats` calls and `min_seconds`.
 
@@ -61,8 +74,9 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64], help="frames per call (1 = no vmap)")
     ap.add_argument("--filter-chunks", type=int, nargs="+", default=[1, 32], help="GistConfig.filter_chunk values")
     ap.add_argument(
-        "--modes", nargs="+", default=["vmap", "map"], choices=["vmap", "map"],
-        help="how batches run: jit(vmap(gist)) or jit(lax.map(gist)) (frames in sequence)",
+        "--modes", nargs="+", default=["vmap", "vmap_sequential", "map"], choices=["vmap", "vmap_sequential", "map"],
+        help="how batches run: jit(vmap(gist)), the same with GistConfig(vmap_sequential=True), "
+        "or jit(lax.map(gist)) (frames in sequence)",
     )
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--input-size", type=int, nargs=2, default=[128, 128], metavar=("H", "W"))
@@ -83,7 +97,12 @@ def main(argv=None):
     for chunk in args.filter_chunks:
         cfg = gist.GistConfig(filter_chunk=chunk)
         one = functools.partial(gist.gist, cfg)
-        fns = {"vmap": jax.jit(jax.vmap(one)), "map": jax.jit(lambda ims, one=one: jax.lax.map(one, ims))}
+        seq = functools.partial(gist.gist, dataclasses.replace(cfg, vmap_sequential=True))
+        fns = {
+            "vmap": jax.jit(jax.vmap(one)),
+            "vmap_sequential": jax.jit(jax.vmap(seq)),
+            "map": jax.jit(lambda ims, one=one: jax.lax.map(one, ims)),
+        }
         single = jax.jit(one)
         for b in args.batches:
             imgs = jax.device_put(jnp.asarray(rng.random((b, h, w)) * 255, dtype))
@@ -105,7 +124,7 @@ def main(argv=None):
     header = [
         "# Gist speed",
         "",
-        f"Command: `{' '.join(shlex.quote(a) for a in [sys.executable.rsplit('/', 1)[-1]] + sys.argv)}`",
+        f"Command: `{command()}`",
         "",
         f"- platform: {jax.default_backend()}, device: {dev.device_kind}",
         f"- CPU: {cpu_model()}, cores usable by this process: {affinity} (of {os.cpu_count()})",

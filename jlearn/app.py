@@ -22,7 +22,7 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 RESULTS_FILE = "results.npz"
@@ -49,12 +49,11 @@ class ArmConf:
     """The arm (reach-protocol.md, "The arm"): an MJCF model shipped in jlearn/models."""
 
     name: str = "planar3"  # -> ReachConfig.arm
-    limits: Any = None  # null: joints 2.. unlimited; a number or list: passed to arm.load
+    limits: Optional[float] = None  # null: joints 2.. unlimited; else clipped to +-limits rad
 
     def __post_init__(self):
         _check(bool(self.name), "arm.name", self.name, "a model name")
-        if isinstance(self.limits, (int, float)) and not isinstance(self.limits, bool):
-            _check(self.limits > 0, "arm.limits", self.limits, "> 0, a list, or null")
+        _check(self.limits is None or self.limits > 0, "arm.limits", self.limits, "> 0 or null")
 
 
 @dataclass
@@ -218,11 +217,13 @@ register_configs()
 # --------------------------------------------------------------------------- conversion
 
 
-def validate(cfg: DictConfig) -> Dict[str, Any]:
+def validate(cfg: DictConfig) -> "JLearnConf":
     """Instantiate every schema (runs each `__post_init__` range check); raises ConfigError."""
     node = cfg
     if "hydra" in cfg:
-        node = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+        node = cfg.copy()
+        with open_dict(node):
+            del node["hydra"]
     try:
         return OmegaConf.to_object(node)
     except ConfigError:
@@ -352,10 +353,16 @@ def job_tag() -> str:
     return ",".join(sorted(keep))
 
 
-def setup_jax(jc: JaxConf) -> None:
-    """Memory, platform and persistent-cache settings; the env vars only act before import."""
-    hc = _hydra_cfg()
-    multi = hc is not None and hc.launcher.get("_target_", BASIC_LAUNCHER) != BASIC_LAUNCHER
+def setup_jax(jc: JaxConf, launcher: Optional[str] = None) -> None:
+    """Memory, platform and persistent-cache settings; the env vars only act before import.
+
+    Under a multi-process launcher (anything but the basic one) XLA does not preallocate
+    GPU memory unless jax.preallocate says so. The cache dir is left alone if already set.
+    """
+    if launcher is None:
+        hc = _hydra_cfg()
+        launcher = hc.launcher.get("_target_", BASIC_LAUNCHER) if hc is not None else None
+    multi = launcher is not None and launcher != BASIC_LAUNCHER
     if jc.preallocate is not None or multi:
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE",
                               "true" if jc.preallocate else "false")
@@ -398,10 +405,13 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     e = cfg.experiment
     keys, ids = run_keys(e.seed, e.first_run, e.runs)
     sigmas = np.asarray(cfg.noise.levels, dtype=float)
+    # The bar over targets is a host callback inside the compiled program, and JAX does not
+    # write programs with host callbacks to the persistent cache: progress=false caches.
     bar, progress = _progress_bar(f"{cfg.method.name} targets", cfg.progress)
     t0 = time.time()
     with jax.enable_x64(cfg.jax.x64):
-        res = reach.run_batch(rcfg, keys, jax.numpy.asarray(sigmas), progress=progress)
+        res = reach.run_batch(rcfg, keys, jax.numpy.asarray(sigmas),
+                              progress=progress if cfg.progress else None)
         arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
     elapsed = time.time() - t0
     bar.close()
@@ -476,6 +486,10 @@ class JLearnCallback(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
             validate(config)
+            if config.experiment.name == "reach":  # ReachConfig's own checks, before any job
+                setup_jax(JaxConf(**OmegaConf.to_container(config.jax)),
+                          config.hydra.launcher.get("_target_"))
+                to_reach_config(config)
         except ConfigError as e:  # Hydra turns callback exceptions into warnings: stop here
             raise SystemExit(f"jlearn: invalid config: {e}") from None
         if config.hydra.launcher.get("_target_") == BASIC_LAUNCHER and config.progress:

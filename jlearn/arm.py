@@ -217,11 +217,20 @@ def jacobian(arm: Arm, q: jax.Array) -> jax.Array:
     return cols[:, :2].T
 
 
+def add_noise(x: jax.Array, key: jax.Array, sigma) -> jax.Array:
+    """The measurement noise model: x + N(0, sigma^2 I), independent per coordinate.
+
+    For callers that already hold the true tip position (one MJX pass per
+    movement); add_noise(fk(arm, q), key, sigma) == measure(arm, q, key, sigma).
+    """
+    x = jnp.asarray(x)
+    return x + jnp.asarray(sigma, x.dtype) * jax.random.normal(key, x.shape, x.dtype)
+
+
 @jax.jit
 def measure(arm: Arm, q: jax.Array, key: jax.Array, sigma) -> jax.Array:
     """A measurement: tip position + N(0, sigma^2 I) (protocol, "The arm"); sigma traced."""
-    x = fk(arm, q)
-    return x + jnp.asarray(sigma, x.dtype) * jax.random.normal(key, x.shape, x.dtype)
+    return add_noise(fk(arm, q), key, sigma)
 
 
 @jax.jit

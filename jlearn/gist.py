@@ -75,6 +75,10 @@ class GistConfig:
         divisor of n_filters; speed only, same features). 1 keeps each
         step's 192 x 192 spectra in cache, fastest on a CPU core; a GPU
         may prefer n_filters (the whole bank in one step).
+    vmap_sequential: under ``jax.vmap``, compute the frames one after
+        another (``lax.map``) instead of as one batch: the same features,
+        and on a CPU core about 2.5x cheaper per frame at 64 frames, whose
+        batched spectra no longer fit in cache. Leave False on a GPU.
     """
 
     image_size: int = 128
@@ -91,6 +95,7 @@ class GistConfig:
     prefilter_pad: int = 5
     normalize: bool = True
     filter_chunk: int = 1
+    vmap_sequential: bool = False
 
     def __post_init__(self):
         def bad(name, why):
@@ -124,8 +129,9 @@ class GistConfig:
             bad("f0", "must be <= 0.5 cycles per pixel (Nyquist)")
         if self.scale_ratio <= 1:
             bad("scale_ratio", "must be > 1")
-        if not isinstance(self.normalize, bool):
-            bad("normalize", "must be a bool")
+        for name in ("normalize", "vmap_sequential"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be a bool")
         if self.filter_chunk < 1 or self.n_filters % self.filter_chunk:
             bad("filter_chunk", f"must be a positive divisor of n_scales * n_orientations = {self.n_filters}")
 
@@ -329,12 +335,37 @@ def gist(cfg: GistConfig, img):
     each chunk of ``filter_chunk`` filters (a ``lax.map`` over the bank): one
     batched product with the transfer functions, batched inverse FFT, crop,
     magnitude and Gaussian channel pooling as two small matmuls. Jittable
-    (cfg static) and vmappable over frames. Feature order: see the module
-    docstring.
+    (cfg static) and vmappable over frames (see cfg.vmap_sequential).
+    Feature order: see the module docstring.
     """
     x = jnp.asarray(img)
     if x.ndim != 2:
         raise ValueError(f"gist: expected a grey image (H, W), got shape {x.shape}")
+    if cfg.vmap_sequential:
+        return _sequential(cfg)(x)
+    return _gist(cfg, x)
+
+
+@functools.lru_cache(maxsize=16)
+def _sequential(cfg: GistConfig):
+    """``_gist`` whose vmap rule is a ``lax.map`` over the batch (cfg.vmap_sequential)."""
+
+    @jax.custom_batching.custom_vmap
+    def one(x):
+        return _gist(cfg, x)
+
+    @one.def_vmap
+    def _rule(axis_size, in_batched, x):
+        del axis_size
+        if not in_batched[0]:
+            return one(x), False
+        return jax.lax.map(one, x), True
+
+    return one
+
+
+def _gist(cfg: GistConfig, x):
+    """``gist`` of one (H, W) image."""
     dtype = _float_dtype(x)
     x = _resize(cfg, x.astype(dtype))
     if cfg.normalize:

@@ -79,6 +79,7 @@ class ReachConfig:
     lam0: float = 1.0  # initial LM damping of every target
     w_cut: float = 0.2  # activation the model must reach to predict (eq. 7)
     cutoff: float = 0.001  # LWPR prediction / Jacobian cutoff
+    fd_lam_reset: bool = False  # hybrid: restart lambda at lam0 with the FD estimate
     ascent_steps: int = 8  # bounded ascent steps of eq. 6-7
     bisect_steps: int = 8  # bisection steps onto the w_cut level set
     # Initial training set (not counted): uniform in a box of joint space.
@@ -482,6 +483,8 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
             go_fd = rejected & ~s.fd_done
             phase = jnp.where(go_fd, 1, jnp.where(is_probe, nxt_probe, trial))
             fd_done = s.fd_done | go_fd
+            if cfg.fd_lam_reset:
+                lms = lms._replace(lam=jnp.where(last_probe, jnp.asarray(cfg.lam0, lms.lam.dtype), lms.lam))
     phase = jnp.asarray(phase, jnp.int32)
 
     # Target bookkeeping.
@@ -591,6 +594,30 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
     return jax.vmap(jax.vmap(functools.partial(_result, cfg)))(s)
 
 
+def place(keys, sigmas, shard="auto"):
+    """(keys, sigmas, R) ready for the batched program.
+
+    With several local devices and shard enabled: keys padded (repeating the
+    last key) to a multiple of the device count and sharded over a 1-D mesh
+    ("runs"), sigmas replicated. Otherwise the arrays as given (default
+    device). R is the number of runs before padding.
+    """
+    if shard not in ("auto", True, False):
+        raise ValueError(f"shard={shard!r}: expected 'auto', True or False")
+    sigmas = jnp.asarray(sigmas, _float()).reshape(-1)
+    keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
+    R = keys.shape[0]
+    devs = jax.local_devices()
+    if shard and len(devs) > 1:
+        pad = (-R) % len(devs)
+        if pad:
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)], axis=0)
+        mesh = Mesh(np.asarray(devs), ("runs",))
+        keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("runs")))
+        sigmas = jax.device_put(sigmas, NamedSharding(mesh, PartitionSpec()))
+    return keys, sigmas, R
+
+
 def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
               shard="auto") -> ReachResult:
     """Runs for every (sigma, key): ReachResult with leading axes (S, R), on the host.
@@ -603,20 +630,7 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
     sharded, sigmas replicated, and the results gathered and stripped.
     """
     _check_sigma(sigmas)
-    sigmas = jnp.asarray(sigmas, _float()).reshape(-1)
-    keys = jnp.asarray(keys) if not isinstance(keys, jax.Array) else keys
-    R = keys.shape[0]
-    devs = jax.local_devices()
-    if shard not in ("auto", True, False):
-        raise ValueError(f"shard={shard!r}: expected 'auto', True or False")
-    if shard and len(devs) > 1:
-        nd = len(devs)
-        pad = (-R) % nd
-        if pad:
-            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)], axis=0)
-        mesh = Mesh(np.asarray(devs), ("runs",))
-        keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("runs")))
-        sigmas = jax.device_put(sigmas, NamedSharding(mesh, PartitionSpec()))
+    keys, sigmas, R = place(keys, sigmas, shard)
     _PROGRESS[:] = [progress, -1]
     try:
         out = _batch(cfg, progress is not None, keys, sigmas)

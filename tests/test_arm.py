@@ -139,6 +139,8 @@ def test_measure_noise_statistics_keys_and_traced_sigma(arm):
     assert len(traces) == 1  # a new sigma does not recompile
     # the unbatched call gives the same draw as its lane
     np.testing.assert_allclose(np.asarray(A.measure(arm, q, keys[5], 0.03)), a[5], atol=1e-12)
+    # the noise model alone, on a known tip position, is the same draw
+    np.testing.assert_allclose(np.asarray(A.add_noise(jnp.asarray(x), keys[5], 0.03)), a[5], atol=1e-12)
 
 
 TWO_LINK = """

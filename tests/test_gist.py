@@ -182,6 +182,12 @@ def test_vmap_equals_loop(gratings, gist_gratings):
         np.testing.assert_allclose(gist_gratings[k], single, rtol=1e-9, atol=1e-13)
 
 
+def test_vmap_sequential_same_features(gratings, gist_gratings):
+    cfg = gist.GistConfig(vmap_sequential=True)
+    out = jax.jit(jax.vmap(lambda im: gist.gist(cfg, im)))(jnp.asarray(gratings[:3]))
+    np.testing.assert_allclose(out, gist_gratings[:3], rtol=1e-9, atol=1e-13)
+
+
 def test_filter_chunk_same_features(images, gist_images):
     cfg = gist.GistConfig(filter_chunk=8)
     np.testing.assert_allclose(np.asarray(GIST(cfg, jnp.asarray(images[0]))), gist_images[0], rtol=1e-10)
@@ -230,6 +236,7 @@ def test_resize_matrix_matches_cv2(n_in, n_out):
         ("prefilter_pad", -3),
         ("normalize", 1),
         ("filter_chunk", 5),
+        ("vmap_sequential", 1),
     ],
 )
 def test_bad_config_raises(field, value):

@@ -67,6 +67,7 @@ class MethodConf:
     lam0: float = 1.0  # initial LM damping of every target
     fd_h: float = 0.2  # forward-difference probe step (rad)
     w_cut: float = 0.2  # activation the model must reach to predict (eq. 7)
+    fd_lam_reset: bool = False  # hybrid: restart lambda at lam0 with the FD estimate
     ascent_steps: int = 8  # bounded gradient-ascent steps of eq. 6-7
     bisect_steps: int = 8  # bisection steps onto the w_cut level set
 

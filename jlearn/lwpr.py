@@ -275,7 +275,7 @@ class RFState(NamedTuple):
     sum_w: jax.Array
     sum_e_cv2: jax.Array
     n_data: jax.Array
-    lam: jax.Array  # forgetting factors lambda_r
+    omega: jax.Array  # 1 - lambda_r (forgetting factors; see _forget)
     s: jax.Array  # projections of the last update (new U, P)
     sum_e2: jax.Array
     SSp: jax.Array
@@ -340,7 +340,7 @@ def _blank_rf(cfg: LWPRConfig, dt) -> RFState:
         sum_w=jnp.full((R,), 1e-10, dt),
         sum_e_cv2=zR,
         n_data=jnp.full((R,), 1e-10, dt),
-        lam=jnp.full((R,), cfg.init_lambda, dt),
+        omega=jnp.full((R,), 1.0 - cfg.init_lambda, dt),
         s=zR,
         sum_e2=jnp.asarray(0.0, dt),
         SSp=jnp.asarray(0.0, dt),
@@ -404,6 +404,15 @@ def _kernel_derivs(cfg, w):
     return -0.5 * jnp.sqrt(w), jnp.where(w > 0.0, 0.125, 0.0)
 
 
+def _forget(x, omega):
+    """lambda x, computed as x - omega x with omega = 1 - lambda stored.
+
+    lambda approaches 0.99999, where a float32 lambda has ~0.5% error in
+    1 - lambda and its schedule stalls below the float32 spacing; storing
+    omega keeps the forgetting rate accurate in float32."""
+    return x - omega * x
+
+
 def _unroll(cfg):
     return True if cfg.n_proj <= 8 else 1
 
@@ -452,9 +461,9 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     where ok0 (derivOk_0) or the RF's participation is false."""
     n = cfg.n_in
     g = cfg.penalty / n
-    lam0 = rf.lam[:, :1]
+    om0 = rf.omega[:, :1]
     nR = rf.n_reg
-    derivok = rmask & (rf.n_data * (1.0 - lam0) > 0.1)
+    derivok = rmask & (rf.n_data * om0 > 0.1)
     ok0 = derivok[:, 0]
     Ps = jnp.where(derivok, s / SSs2, 0.0)
     h_lev = w * jnp.sum(Ps * s, axis=-1)
@@ -525,9 +534,10 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     else:
         D = jnp.einsum("kin,kim->knm", M, M)
     one_h = 1.0 - h_lev
-    H = jnp.where(derivok, rf.lam * rf.H + (w / one_h * e_cv_star * T)[:, None] * s, rf.H)
+    H = jnp.where(derivok, _forget(rf.H, rf.omega) + (w / one_h * e_cv_star * T)[:, None] * s,
+                  rf.H)
     rr = jnp.where(
-        derivok, rf.lam * rf.rr + (w * w * ecs2 / one_h * T)[:, None] * s * s, rf.rr
+        derivok, _forget(rf.rr, rf.omega) + (w * w * ecs2 / one_h * T)[:, None] * s * s, rf.rr
     )
     return M, D, alpha, b, hm, H, rr, ok0
 
@@ -554,7 +564,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     part = rf.active & (w > W_UPDATE)  # RFs updated by this sample
 
     # Step 3a: weighted means with S = lambda_0 sum_w_0 (old values).
-    S = rf.lam[:, 0] * rf.sum_w[:, 0]
+    S = _forget(rf.sum_w[:, 0], rf.omega[:, 0])
     Sw = S + w
     x0 = (S[:, None] * rf.x0 + w[:, None] * xn) / Sw[:, None]
     var_x = (S[:, None] * rf.var_x + w[:, None] * jnp.square(xn - x0)) / Sw[:, None]
@@ -567,18 +577,19 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     s_old, xres = _project(cfg, rf.U, rf.P, z, rmask)
     e_cv = t[:, None] - jnp.cumsum(jnp.where(rmask, rf.beta * s_old, 0.0), axis=-1)
     ytar = jnp.concatenate([t[:, None], e_cv[:, :-1]], axis=-1)
-    lam = rf.lam
+    om = rf.omega
+    om3 = om[..., None]
     wc = w[:, None]
-    sum_w = jnp.where(rmask, lam * rf.sum_w + wc, rf.sum_w)
-    lam_slow = 0.9 + 0.1 * lam
-    SXY = lam_slow[..., None] * rf.SXresYres + (wc * ytar)[..., None] * xres
+    sum_w = jnp.where(rmask, _forget(rf.sum_w, om) + wc, rf.sum_w)
+    # lambda_slow = 0.9 + 0.1 lambda = 1 - 0.1 omega
+    SXY = _forget(rf.SXresYres, 0.1 * om3) + (wc * ytar)[..., None] * xres
     nrm2 = jnp.sum(SXY * SXY, axis=-1)
     okn = nrm2 > 1e-24
     U = jnp.where(okn[..., None], SXY * jax.lax.rsqrt(jnp.where(okn, nrm2, 1.0))[..., None],
                   rf.U)
-    SSs2 = lam * rf.SSs2 + wc * s_old * s_old
-    SSYres = lam * rf.SSYres + wc * ytar * s_old
-    SSXres = lam[..., None] * rf.SSXres + (wc * s_old)[..., None] * xres
+    SSs2 = _forget(rf.SSs2, om) + wc * s_old * s_old
+    SSYres = _forget(rf.SSYres, om) + wc * ytar * s_old
+    SSXres = _forget(rf.SSXres, om3) + (wc * s_old)[..., None] * xres
     beta = SSYres / SSs2
     P = SSXres / SSs2[..., None]
     m3 = rmask[..., None]
@@ -589,17 +600,17 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     SSs2 = jnp.where(rmask, SSs2, rf.SSs2)
     SSYres = jnp.where(rmask, SSYres, rf.SSYres)
     beta = jnp.where(rmask, beta, rf.beta)
-    lam_R = _pick(lam, rf.n_reg - 1)
-    SSp = lam_R * rf.SSp + jnp.sum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0),
+    om_R = _pick(om, rf.n_reg - 1)
+    SSp = _forget(rf.SSp, om_R) + jnp.sum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0),
                                    axis=-1)
     s_new, _ = _project(cfg, U, P, z, rmask)
     n_eff = _n_eff(cfg, rf)  # uses the old n_data (before step f)
     yhat = jnp.sum(jnp.where(rs[None, :] < n_eff[:, None], beta * s_new, 0.0), axis=-1)
     e = t - yhat
     e_cv_star = jnp.where(n_eff > 0, _pick(e_cv, n_eff - 1), t)
-    err_ok = rf.n_data[:, 0] * (1.0 - rf.lam[:, 0]) > 0.1
-    sum_e2 = jnp.where(err_ok, lam_R * rf.sum_e2 + w * e * e, rf.sum_e2)
-    sum_e_cv2 = jnp.where(err_ok[:, None] & rmask, lam * rf.sum_e_cv2 + wc * e_cv * e_cv,
+    err_ok = rf.n_data[:, 0] * om[:, 0] > 0.1
+    sum_e2 = jnp.where(err_ok, _forget(rf.sum_e2, om_R) + w * e * e, rf.sum_e2)
+    sum_e_cv2 = jnp.where(err_ok[:, None] & rmask, _forget(rf.sum_e_cv2, om) + wc * e_cv * e_cv,
                           rf.sum_e_cv2)
     trust = rf.trustworthy | (rf.n_data[:, 0] > 2 * n)
 
@@ -632,7 +643,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
         part & (nR < n) & (nR >= 2)
         & (mse_R < cfg.add_threshold * mse_R1)
         & (nd_R > 0.99 * rf.n_data[:, 0])
-        & (nd_R * (1.0 - lam_R) > 0.5)
+        & (nd_R * om_R > 0.5)
     )
     add = want & (nR < R)
     proj_overflow = jnp.sum(want & ~add).astype(jnp.int32)
@@ -645,7 +656,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     SSXres = jnp.where(nc3, 0.0, SSXres)
     SSs2 = jnp.where(newcol, cfg.init_S2, SSs2)
     sum_w = jnp.where(newcol, 1e-10, sum_w)
-    lam = jnp.where(newcol, cfg.init_lambda, lam)
+    om = jnp.where(newcol, 1.0 - cfg.init_lambda, om)
     n_data = jnp.where(newcol, 0.0, rf.n_data)
     SSYres = jnp.where(newcol, 0.0, SSYres)
     beta = jnp.where(newcol, 0.0, beta)
@@ -659,15 +670,16 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     # Step 3f: data counts and forgetting schedule of every projection
     # (including one added in 3e).
     rmask2 = rs[None, :] < n_reg[:, None]
-    n_data = jnp.where(rmask2, lam * n_data + 1.0, n_data)
-    lam = jnp.where(rmask2, cfg.tau_lambda * lam + cfg.final_lambda * (1.0 - cfg.tau_lambda),
-                    lam)
+    n_data = jnp.where(rmask2, _forget(n_data, om) + 1.0, n_data)
+    # lambda <- tau lambda + final (1 - tau)  <=>  omega <- tau omega + (1 - final)(1 - tau)
+    om = jnp.where(rmask2, cfg.tau_lambda * om + (1.0 - cfg.final_lambda) * (1.0 - cfg.tau_lambda),
+                   om)
 
     new = RFState(
         active=rf.active, trustworthy=trust, n_reg=n_reg, c=rf.c, M=M, D=D, alpha=alpha,
         b=b, h=hm, x0=x0, var_x=var_x, beta0=beta0, U=U, P=P, SXresYres=SXY,
         SSXres=SSXres, SSs2=SSs2, SSYres=SSYres, beta=beta, H=H, rr=rr, sum_w=sum_w,
-        sum_e_cv2=sum_e_cv2, n_data=n_data, lam=lam, s=s_keep, sum_e2=sum_e2, SSp=SSp,
+        sum_e_cv2=sum_e_cv2, n_data=n_data, omega=om, s=s_keep, sum_e2=sum_e2, SSp=SSp,
     )
 
     def keep_part(a_new, a_old):

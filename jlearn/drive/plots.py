@@ -49,8 +49,11 @@ def draw_path(ax, x, y, mode):
         seen.add(m)
 
 
-def trajectories(cfg, res, path, seed: int = 0, stride: int = 4):
-    """One panel per phase: path of `seed` over the phase's ground, by mode."""
+def trajectories(cfg, records, path, seed: int = 0, stride: int = 4):
+    """One panel per phase: path of `seed` over the phase's ground, by mode.
+
+    records: {phase name: {field: (seeds, T)}} as `scenario.run_scenario`
+    returns under 'phases' (or read back from drive_raw.npz)."""
     from jlearn.drive.scenario import ground_of
 
     phases = cfg.phases
@@ -63,9 +66,10 @@ def trajectories(cfg, res, path, seed: int = 0, stride: int = 4):
         g = ground_of(cfg, ph)
         ax.imshow(g.image[::stride, ::stride], cmap="gray", vmin=0, vmax=255,
                   extent=g.extent, interpolation="bilinear")
-        rec = res["phases"][ph.name]
+        rec = records[ph.name]
         draw_path(ax, rec["x"][seed], rec["y"][seed], rec["mode"][seed])
-        ext = np.asarray(res["worlds"][ph.name].trk.extent, float)
+        m = 2.0  # the texture's margin around the tiles (track.texture's default)
+        ext = np.array(g.extent) + np.array([m, -m, m, -m])
         ax.set_xlim(ext[0] - 0.3, ext[1] + 0.3)
         ax.set_ylim(ext[2] - 0.3, ext[3] + 0.3)
         laps = float(rec["progress"][seed, -1])
@@ -79,7 +83,7 @@ def trajectories(cfg, res, path, seed: int = 0, stride: int = 4):
     return _save(fig, path)
 
 
-def steering(cfg, res, path, seed: int = 0, phases=None, t_max=None):
+def steering(cfg, records, path, seed: int = 0, phases=None, t_max=None):
     """Teacher, predicted and executed steering over time for `phases`
     (default: the phases with a demonstration), manual frames shaded."""
     if phases is None:
@@ -87,7 +91,7 @@ def steering(cfg, res, path, seed: int = 0, phases=None, t_max=None):
     fig, axes = plt.subplots(len(phases), 1, figsize=(11, 2.8 * len(phases)), squeeze=False,
                              layout="constrained")
     for ax, name in zip(axes[:, 0], phases):
-        rec = res["phases"][name]
+        rec = records[name]
         T = rec["mode"].shape[1]
         t = np.arange(T) * cfg.dt
         sel = slice(None) if t_max is None else t <= t_max

@@ -622,8 +622,6 @@ def run_experiment(cfg: DriveConfig, out_dir: str, seeds: int = 1, key=None, log
     and seed), trajectories.png (top-down, coloured by mode, Figs. 7-9),
     steering.png (manual / predicted / executed, Fig. 10), run.json (configs,
     PCA facts, timings). Returns a summary dict."""
-    from jlearn.drive import plots
-
     os.makedirs(out_dir, exist_ok=True)
     res = run_scenario(cfg, key=key, seeds=seeds, log=log)
     raw = {f"{ph}/{k}": v for ph, rec in res["phases"].items() for k, v in rec.items()}
@@ -635,9 +633,7 @@ def run_experiment(cfg: DriveConfig, out_dir: str, seeds: int = 1, key=None, log
         f.write(md)
     with open(os.path.join(out_dir, "metrics.csv"), "w") as f:
         f.write(metrics.to_csv(table_rows))
-    figs = []
-    figs.append(plots.trajectories(cfg, res, os.path.join(out_dir, "trajectories.png")))
-    figs.append(plots.steering(cfg, res, os.path.join(out_dir, "steering.png")))
+    figs = figures(cfg, res["phases"], out_dir)
     summary = dict(
         config=_jsonable(cfg), lwpr_config=_jsonable(res["lwpr_cfg"]), info=res["info"],
         timing=res["timing"], seeds=seeds, jax_version=jax.__version__,
@@ -647,6 +643,24 @@ def run_experiment(cfg: DriveConfig, out_dir: str, seeds: int = 1, key=None, log
         json.dump(summary, f, indent=1, default=str)
     summary.update(rows=rows, table=md, figures=figs, out_dir=out_dir)
     return summary
+
+
+def figures(cfg: DriveConfig, records: dict, out_dir: str) -> list:
+    """trajectories.png and steering.png from frame records {phase: {field: (seeds, T)}}."""
+    from jlearn.drive import plots
+
+    return [plots.trajectories(cfg, records, os.path.join(out_dir, "trajectories.png")),
+            plots.steering(cfg, records, os.path.join(out_dir, "steering.png"))]
+
+
+def load_raw(path) -> dict:
+    """Frame records {phase: {field: (seeds, T)}} from a drive_raw.npz."""
+    out = {}
+    with np.load(path) as z:
+        for k in z.files:
+            ph, field = k.split("/", 1)
+            out.setdefault(ph, {})[field] = z[k]
+    return out
 
 
 def _jsonable(obj):
@@ -665,8 +679,13 @@ def main(argv=None):
     ap.add_argument("--out", default="results/drive", help="output folder")
     ap.add_argument("--seeds", type=int, default=1, help="seeds run as one vmapped batch")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    ap.add_argument("--replot", action="store_true",
+                    help="only redraw the figures from OUT/drive_raw.npz")
     a = ap.parse_args(argv)
     cfg = DriveConfig.fast() if a.fast else DriveConfig()
+    if a.replot:
+        print(figures(cfg, load_raw(os.path.join(a.out, "drive_raw.npz")), a.out))
+        return
     t = time.time()
     s = run_experiment(cfg, a.out, seeds=a.seeds, key=jax.random.PRNGKey(a.seed))
     print(s["table"])

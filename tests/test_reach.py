@@ -1,0 +1,405 @@
+"""jlearn.reach: the reaching protocol against references and its own invariants.
+
+The lm method is checked movement by movement against an independent float64
+NumPy implementation of the protocol (closed-form planar kinematics, the
+same random draws). The learning methods are checked by behaviour (fewer
+movements on late visits), bookkeeping invariants and batched == separate.
+Configs are small so that compiles stay short.
+"""
+
+import functools
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jlearn import arm as arm_lib
+from jlearn import lwpr
+from jlearn import reach
+
+LINKS = np.array([3.0, 2.5, 2.0])
+
+
+def planar_fk(q):
+    c = np.cumsum(np.asarray(q, np.float64))
+    return np.array([(LINKS * np.cos(c)).sum(), (LINKS * np.sin(c)).sum()])
+
+
+def reference_lm(cfg, key, sigma, targets):
+    """The lm method of the protocol in NumPy float64, movement by movement.
+
+    Randomness (initial box, noise) is drawn with the same keys as jlearn;
+    everything else (kinematics, the damped system of eq. 5, accept/reject,
+    forward differences, target bookkeeping) is independent.
+    """
+    n = 3
+    k_init, _, k_noise = (jax.random.fold_in(key, i) for i in range(3))
+    u = np.asarray(jax.random.uniform(jax.random.fold_in(k_init, 0), (cfg.n_init, n), jnp.float64, -1.0, 1.0))
+    q_init = np.asarray(cfg.init_center) + cfg.init_halfwidth * u
+    k_in = jax.random.fold_in(k_init, 1)
+    last = cfg.n_init - 1
+    q_arm = q_init[last]
+    x_arm = planar_fk(q_arm) + sigma * np.asarray(jax.random.normal(jax.random.fold_in(k_in, last), (2,), jnp.float64))
+    m = 0
+    out = {"moves": [], "error": [], "true_error": [], "reached": []}
+    for xd in np.asarray(targets):
+        q_acc, r_acc = q_arm.copy(), xd - x_arm
+        cost, lam = r_acc @ r_acc, cfg.lam0
+        phase = "init" if np.sqrt(cost) <= cfg.tol else 0
+        q0 = q_arm.copy()
+        J = np.zeros((2, n))
+        probes = np.zeros((n, 2))
+        moves = 0
+        while True:
+            if phase == "init":
+                q = q0
+            elif phase == "trial":
+                A = J.T @ J
+                d = np.diag(A) if cfg.damping == "diag" else np.ones(n)
+                if cfg.damping == "diag":
+                    d = np.maximum(d, np.finfo(float).eps * max(d.max(), 1.0))
+                q = q_acc + np.linalg.solve(A + lam * np.diag(d), J.T @ r_acc)
+            else:
+                q = q_acc + cfg.fd_h * np.eye(n)[phase]
+            noise = np.asarray(jax.random.normal(jax.random.fold_in(k_noise, m), (2,), jnp.float64))
+            x_true = planar_fk(q)
+            x = x_true + sigma * noise
+            m += 1
+            moves += 1
+            r = xd - x
+            if phase == "init":
+                q_acc, r_acc, cost, lam, phase = q, r, r @ r, cfg.lam0, 0
+            elif phase == "trial":
+                if r @ r < cost:
+                    q_acc, r_acc, cost, lam, phase = q, r, r @ r, lam / 10, 0
+                else:
+                    lam = min(lam * 10, 1e12)
+            else:
+                probes[phase] = x
+                if phase == n - 1:
+                    J = (probes - (xd - r_acc)[None, :]).T / cfg.fd_h
+                    phase = "trial"
+                else:
+                    phase += 1
+            err = np.linalg.norm(r)
+            if err <= cfg.tol or moves >= cfg.max_moves:
+                out["moves"].append(moves)
+                out["error"].append(err)
+                out["true_error"].append(np.linalg.norm(xd - x_true))
+                out["reached"].append(err <= cfg.tol)
+                q_arm, x_arm = q, x
+                break
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+TINY = dict(n_per_cluster=3, max_moves=40, max_rfs=48)
+
+
+@pytest.fixture(scope="module")
+def cfg_lm():
+    return reach.ReachConfig(method="lm", **TINY)
+
+
+@pytest.fixture(scope="module")
+def lm_result(cfg_lm):
+    return reach.run(cfg_lm, jax.random.PRNGKey(3), 0.03)
+
+
+def test_lm_matches_numpy_reference(cfg_lm, lm_result):
+    ref = reference_lm(cfg_lm, jax.random.PRNGKey(3), 0.03, lm_result.targets)
+    np.testing.assert_array_equal(np.asarray(lm_result.moves), ref["moves"])
+    np.testing.assert_array_equal(np.asarray(lm_result.reached), ref["reached"])
+    np.testing.assert_allclose(np.asarray(lm_result.error), ref["error"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(lm_result.true_error), ref["true_error"], rtol=0, atol=1e-9)
+
+
+def test_lm_reference_with_levenberg_damping_and_zero_noise():
+    cfg = reach.ReachConfig(method="lm", damping="levenberg", n_per_cluster=2, max_moves=30)
+    r = reach.run(cfg, jax.random.PRNGKey(5), 0.0)
+    ref = reference_lm(cfg, jax.random.PRNGKey(5), 0.0, r.targets)
+    np.testing.assert_array_equal(np.asarray(r.moves), ref["moves"])
+    np.testing.assert_allclose(np.asarray(r.error), ref["error"], rtol=0, atol=1e-9)
+    # no noise: measured and true errors coincide
+    np.testing.assert_allclose(np.asarray(r.error), np.asarray(r.true_error), rtol=0, atol=1e-12)
+
+
+def test_lm_costs_four_movements_per_iteration_and_does_not_learn(cfg_lm, lm_result):
+    moves = np.asarray(lm_result.moves)
+    assert np.all(lm_result.reached)
+    # 3 probes + 1 trial per LM iteration: a reached target costs 4k (+ rejected trials)
+    assert np.all(moves >= 4)
+    assert 8 <= moves.mean() <= 30
+    assert np.all(np.asarray(lm_result.n_updates) == 0) and np.all(np.asarray(lm_result.n_rfs) == 0)
+    assert int(lm_result.n_overflow) == 0
+
+
+def test_same_key_same_result(cfg_lm, lm_result):
+    again = reach.run(cfg_lm, jax.random.PRNGKey(3), 0.03)
+    for a, b in zip(lm_result, again):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_jit_equals_eager():
+    cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=12)
+    key = jax.random.PRNGKey(11)
+    jitted = reach.run(cfg, key, 0.03)
+    with jax.disable_jit():
+        eager = reach.run(cfg, key, 0.03)
+    np.testing.assert_array_equal(np.asarray(jitted.moves), np.asarray(eager.moves))
+    np.testing.assert_allclose(np.asarray(jitted.error), np.asarray(eager.error), rtol=1e-10, atol=1e-12)
+
+
+def test_targets_follow_the_protocol():
+    cfg = reach.ReachConfig(n_per_cluster=40)
+    targets, cluster = reach.make_targets(cfg, jax.random.PRNGKey(0))
+    targets, cluster = np.asarray(targets), np.asarray(cluster)
+    assert targets.shape == (160, 2) and cluster.shape == (160,)
+    np.testing.assert_array_equal(cluster[:8], [0, 1, 2, 3, 0, 1, 2, 3])  # interleaved visits
+    for c, ang in enumerate(cfg.cluster_angles):
+        pts = targets[cluster == c]
+        centre = pts.mean(0)
+        # a disc of radius 0.6 around a centre at radius 4..6, angle +-10 deg
+        assert np.max(np.linalg.norm(pts[:, None] - pts[None], axis=-1)) <= 2 * cfg.disc_radius + 1e-12
+        assert 4.0 - 0.3 <= np.linalg.norm(centre) <= 6.0 + 0.3
+        d = np.rad2deg(np.arctan2(centre[1], centre[0])) - ang
+        assert abs((d + 180) % 360 - 180) <= 10 + 6
+    assert np.all(np.linalg.norm(targets, axis=1) <= 6.6 + 1e-12)
+
+
+def test_common_random_numbers_across_sigma_and_method():
+    """Same seed: same initial set and targets; noise = sigma * the same draws."""
+    cfg_lm = reach.ReachConfig(method="lm", **TINY)
+    cfg_nv = reach.ReachConfig(method="naive", **TINY)
+    key = jax.random.PRNGKey(7)
+    s0 = reach._init(cfg_lm, key, 0.0)
+    s1 = reach._init(cfg_lm, key, 0.02)
+    s2 = reach._init(cfg_lm, key, 0.05)
+    e1 = np.asarray(s1.lms.r - s0.lms.r)
+    e2 = np.asarray(s2.lms.r - s0.lms.r)
+    assert np.linalg.norm(e1) > 0
+    np.testing.assert_allclose(e2, e1 * 2.5, rtol=1e-10, atol=1e-14)
+    np.testing.assert_array_equal(np.asarray(s0.targets), np.asarray(s2.targets))
+    sn = reach._init(cfg_nv, key, 0.02)
+    np.testing.assert_array_equal(np.asarray(sn.targets), np.asarray(s1.targets))
+    # the shortcut measurement equals arm.measure (one MJX pass per movement)
+    a = cfg_lm.arm_model()
+    q = jnp.array([0.3, -1.2, 2.0])
+    k = jax.random.PRNGKey(1)
+    np.testing.assert_array_equal(np.asarray(reach._measure(arm_lib.fk(a, q), k, 0.03)),
+                                  np.asarray(arm_lib.measure(a, q, k, 0.03)))
+
+
+# -- learning methods ---------------------------------------------------------
+
+SMALL = dict(n_per_cluster=8, max_moves=40, max_rfs=64)
+KEYS = jax.random.split(jax.random.PRNGKey(42), 3)
+SIGMAS = (0.005, 0.03)
+
+
+@pytest.fixture(scope="module", params=[("naive", "hybrid"), ("integrated", "hybrid")],
+                ids=["naive", "integrated"])
+def learnt(request):
+    method, jk = request.param
+    cfg = reach.ReachConfig(method=method, jacobian=jk, **SMALL)
+    return cfg, reach.run_batch(cfg, KEYS, SIGMAS)
+
+
+def test_batch_shapes_and_invariants(learnt):
+    cfg, r = learnt
+    S, R, T = len(SIGMAS), KEYS.shape[0], cfg.n_targets
+    assert r.moves.shape == (S, R, T) and r.moves.dtype == np.int32
+    assert r.targets.shape == (S, R, T, 2) and r.cluster.shape == (S, R, T)
+    assert r.n_overflow.shape == (S, R)
+    assert np.all((r.moves >= 1) & (r.moves <= cfg.max_moves))
+    np.testing.assert_array_equal(r.reached, r.error <= cfg.tol)
+    assert np.all(r.moves[~r.reached] == cfg.max_moves)
+    # every movement trains LWPR: updates = initial set + movements so far
+    np.testing.assert_array_equal(r.n_updates, cfg.n_init + np.cumsum(r.moves, axis=-1))
+    assert np.all(np.diff(r.n_rfs, axis=-1) >= 0) and np.all(r.n_rfs <= 3 * cfg.max_rfs)
+    assert np.all(r.n_rfs[..., 0] >= 3)
+    # measured vs noise-free error: differ by the noise only
+    for i, s in enumerate(SIGMAS):
+        assert np.all(np.abs(r.error[i] - r.true_error[i]) <= 6 * s * np.sqrt(2))
+    # same targets for every sigma of a seed (common random numbers)
+    np.testing.assert_array_equal(r.targets[0], r.targets[1])
+
+
+def test_learning_methods_need_fewer_moves_on_late_visits(learnt):
+    cfg, r = learnt
+    per_visit = r.moves.reshape(r.moves.shape[:2] + (cfg.n_per_cluster, cfg.n_clusters)).mean(axis=(1, 3))
+    first, last = per_visit[:, :2].mean(1), per_visit[:, -3:].mean(1)
+    assert np.all(last < first), (first, last)
+    assert np.all(last < 8), last
+
+
+def test_batch_equals_separate_runs(learnt):
+    cfg, r = learnt
+    i, j = 1, 2
+    single = reach.run(cfg, KEYS[j], SIGMAS[i])
+    np.testing.assert_array_equal(np.asarray(single.moves), r.moves[i, j])
+    np.testing.assert_array_equal(np.asarray(single.n_rfs), r.n_rfs[i, j])
+    np.testing.assert_allclose(np.asarray(single.error), r.error[i, j], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(single.targets), r.targets[i, j], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("jk", ["true", "model", "broyden"])
+def test_integrated_jacobian_variants(jk):
+    cfg = reach.ReachConfig(method="integrated", jacobian=jk, n_per_cluster=2, max_moves=25, max_rfs=32)
+    r = reach.run(cfg, jax.random.PRNGKey(1), 0.005)
+    moves = np.asarray(r.moves)
+    assert np.all((moves >= 1) & (moves <= 25))
+    np.testing.assert_array_equal(np.asarray(r.n_updates), cfg.n_init + np.cumsum(moves))
+    assert np.all(np.isfinite(np.asarray(r.error)))
+    if jk == "true":
+        # the exact Jacobian removes model error from LM: every target is reached
+        assert np.all(np.asarray(r.reached)), moves
+
+
+def test_sigma_is_traced_no_recompile(caplog):
+    cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=10)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    reach.run_batch(cfg, keys, (0.01, 0.02))
+
+    def count(sigmas):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+            reach.run_batch(cfg, keys, sigmas)
+        return sum("_batch" in rec.getMessage() for rec in caplog.records)
+
+    assert count((0.04, 0.06)) == 0
+    assert count((0.0, 0.1)) == 0
+    # the counter can fail: a new static config compiles
+    cfg2 = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=11)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+        reach.run_batch(cfg2, keys, (0.04, 0.06))
+    assert sum("_batch" in rec.getMessage() for rec in caplog.records) >= 1
+
+
+def test_progress_callback():
+    cfg = reach.ReachConfig(method="lm", n_per_cluster=6, max_moves=10)  # 24 targets
+    calls = []
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    r = reach.run_batch(cfg, keys, (0.03,), progress=lambda d, t: calls.append((d, t)))
+    assert calls[-1] == (24, 24)
+    done = [d for d, _ in calls]
+    assert done == sorted(done) and len(set(done)) == len(done)
+    assert all(t == 24 for _, t in calls) and 2 <= len(calls) <= 24 // reach.PROGRESS_EVERY + 2
+    assert any(0 < d < 24 for d in done)
+    plain = reach.run_batch(cfg, keys, (0.03,))
+    np.testing.assert_array_equal(r.moves, plain.moves)
+
+
+# -- the initial solution of the integrated method ------------------------------
+
+def _fitted_model(cfg):
+    lc = cfg.lwpr_config()
+    a = cfg.arm_model()
+    rng = np.random.default_rng(0)
+    Q = np.asarray(cfg.init_center) + 0.1 * rng.uniform(-1, 1, (40, 3))
+    X = np.stack([planar_fk(q) for q in Q])
+    return lc, lwpr.fit(lc, lwpr.init(lc), jnp.asarray(X), jnp.asarray(Q)), X
+
+
+def test_ascent_reaches_the_w_cut_level_set():
+    cfg = reach.ReachConfig()
+    lc, model, X = _fitted_model(cfg)
+    f = lambda x: float(reach._min_max_logw(lc, model, jnp.asarray(x)))
+    L = np.log(cfg.w_cut)
+    asc = jax.jit(functools.partial(reach.ascend, cfg))
+    for xd in ([-4.0, 2.0], [5.0, -3.0], X.mean(0) + [1.5, 0.0]):
+        xt = np.asarray(asc(model, jnp.asarray(xd)))
+        assert f(xd) < L
+        assert L <= f(xt) <= L + 0.01, (xd, f(xt))
+        # it moved towards the known region
+        assert np.linalg.norm(xt - X.mean(0)) < np.linalg.norm(np.asarray(xd) - X.mean(0))
+    inside = X[0]
+    assert f(inside) >= L
+    np.testing.assert_array_equal(np.asarray(asc(model, jnp.asarray(inside))), inside)
+    # no trustworthy RF: nowhere to go, x_d is returned unchanged
+    empty = lwpr.init(lc)
+    np.testing.assert_array_equal(np.asarray(asc(empty, jnp.asarray([1.0, 2.0]))), [1.0, 2.0])
+
+
+def test_pinv_tall_matches_numpy():
+    rng = np.random.default_rng(1)
+    cases = [rng.normal(size=(3, 2)), np.outer(rng.normal(size=3), rng.normal(size=2)),
+             np.zeros((3, 2)), 1e-3 * rng.normal(size=(3, 2))]
+    for G in cases:
+        J = np.asarray(reach._pinv_tall(jnp.asarray(G)))
+        np.testing.assert_allclose(J, np.linalg.pinv(G), rtol=1e-9, atol=1e-9)
+    G = cases[0]
+    np.testing.assert_allclose(np.asarray(reach._pinv_tall(jnp.asarray(G))) @ G, np.eye(2), atol=1e-12)
+
+
+# -- configuration ------------------------------------------------------------
+
+def test_config_is_hashable_and_derives_lwpr():
+    cfg = reach.ReachConfig(cluster_angles=[100, 190, 280, 10], init_center=[0.3, 0.9, 0.9])
+    assert isinstance(cfg.cluster_angles, tuple) and hash(cfg) == hash(reach.ReachConfig())
+    assert cfg == reach.ReachConfig()
+    lc = cfg.lwpr_config()
+    assert (lc.n_in, lc.n_out, lc.max_rfs, lc.w_gen, lc.diag_only, lc.meta) == (2, 3, 128, 0.2, True, False)
+    assert lc.init_D == 400.0 and lc.init_alpha == 50.0 and lc.norm_in == 15.0 and lc.update_D
+    assert cfg.n_targets == 200
+    d = reach.ReachConfig()
+    assert (d.tol, d.max_moves, d.fd_h, d.lam0, d.w_cut, d.cutoff) == (0.15, 100, 0.2, 1.0, 0.2, 0.001)
+    assert (d.init_center, d.init_halfwidth, d.n_init) == ((0.3, 0.9, 0.9), 0.15, 15)
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(method="newton"), "method"),
+    (dict(jacobian="exact"), "jacobian"),
+    (dict(damping="marquardt"), "damping"),
+    (dict(tol=0.0), "tol"),
+    (dict(tol=-0.1), "tol"),
+    (dict(max_moves=0), "max_moves"),
+    (dict(fd_h=-0.2), "fd_h"),
+    (dict(lam0=0.0), "lam0"),
+    (dict(w_cut=1.5), "w_cut"),
+    (dict(disc_radius=-0.6), "disc_radius"),
+    (dict(cluster_radius=(4.0, 7.2)), "cluster_radius"),
+    (dict(cluster_radius=(6.0, 4.0)), "cluster_radius"),
+    (dict(n_per_cluster=0), "n_per_cluster"),
+    (dict(init_center=(0.3, 0.9)), "init_center"),
+    (dict(max_rfs=2.5), "max_rfs"),
+    (dict(arm="no_such_arm"), "arm"),
+])
+def test_bad_config_raises(kw, field):
+    with pytest.raises(ValueError, match=field):
+        reach.ReachConfig(**kw)
+
+
+def test_target_outside_reach_names_the_value():
+    with pytest.raises(ValueError, match=r"cluster_radius=\(4.0, 7.0\).*reach"):
+        reach.ReachConfig(cluster_radius=(4.0, 7.0), disc_radius=0.6)
+
+
+def test_negative_sigma_raises_before_compiling(caplog):
+    cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=7)
+    with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+        with pytest.raises(ValueError, match="sigma"):
+            reach.run(cfg, jax.random.PRNGKey(0), -0.01)
+        with pytest.raises(ValueError, match="sigma"):
+            reach.run_batch(cfg, jax.random.split(jax.random.PRNGKey(0), 2), (0.01, -0.03))
+        with pytest.raises(ValueError, match="sigma"):
+            reach.run_batch(cfg, jax.random.split(jax.random.PRNGKey(0), 2), (0.01, float("nan")))
+    assert not any("_batch" in r.getMessage() or "_run_jit" in r.getMessage() for r in caplog.records)
+
+
+# -- the full protocol (long) ---------------------------------------------------
+
+@pytest.mark.slow
+def test_full_protocol_expected_shapes():
+    """200 targets, 3 seeds, sigma = 0.03: lm flat near 16, learning methods fall."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    res = {m: reach.run_batch(reach.ReachConfig(method=m), keys, (0.03,)) for m in reach.METHODS}
+    lm_moves = res["lm"].moves[0]
+    assert 12 <= lm_moves.mean() <= 22
+    assert abs(lm_moves[:, :100].mean() - lm_moves[:, 100:].mean()) < 3
+    for m in ("naive", "integrated"):
+        mv = res[m].moves[0]
+        assert mv[:, 100:].mean() < mv[:, :20].mean()
+        assert mv[:, 100:].mean() < lm_moves[:, 100:].mean()

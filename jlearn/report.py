@@ -118,7 +118,7 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
     summ = {}
     for i, c in enumerate(cells):
         s = stats.summarize(c.moves, c.reached, c.cluster, c.n_rfs, last_n=last_n,
-                            n_boot=n_boot, seed=i)
+                            n_boot=n_boot, seed=0)
         summ[id(c)] = s
         ch = _chapter(c.sigma)
         kind = "naive" if c.method == "naive" else ("integrated" if c.method == "integrated"

@@ -173,15 +173,14 @@ def test_common_random_numbers_across_sigma_and_method():
     cfg_lm = reach.ReachConfig(method="lm", **TINY)
     cfg_nv = reach.ReachConfig(method="naive", **TINY)
     key = jax.random.PRNGKey(7)
-    s0 = reach._init(cfg_lm, key, 0.0)
-    s1 = reach._init(cfg_lm, key, 0.02)
-    s2 = reach._init(cfg_lm, key, 0.05)
+    init = jax.jit(reach._init, static_argnums=0)
+    s0, s1, s2 = (init(cfg_lm, key, s) for s in (0.0, 0.02, 0.05))
     e1 = np.asarray(s1.lms.r - s0.lms.r)
     e2 = np.asarray(s2.lms.r - s0.lms.r)
     assert np.linalg.norm(e1) > 0
     np.testing.assert_allclose(e2, e1 * 2.5, rtol=1e-10, atol=1e-14)
     np.testing.assert_array_equal(np.asarray(s0.targets), np.asarray(s2.targets))
-    sn = reach._init(cfg_nv, key, 0.02)
+    sn = init(cfg_nv, key, 0.02)
     np.testing.assert_array_equal(np.asarray(sn.targets), np.asarray(s1.targets))
     # the shortcut measurement equals arm.measure (one MJX pass per movement)
     a = cfg_lm.arm_model()
@@ -327,11 +326,12 @@ def test_pinv_tall_matches_numpy():
     rng = np.random.default_rng(1)
     cases = [rng.normal(size=(3, 2)), np.outer(rng.normal(size=3), rng.normal(size=2)),
              np.zeros((3, 2)), 1e-3 * rng.normal(size=(3, 2))]
+    pinv = jax.jit(reach._pinv_tall)
     for G in cases:
-        J = np.asarray(reach._pinv_tall(jnp.asarray(G)))
+        J = np.asarray(pinv(jnp.asarray(G)))
         np.testing.assert_allclose(J, np.linalg.pinv(G), rtol=1e-9, atol=1e-9)
     G = cases[0]
-    np.testing.assert_allclose(np.asarray(reach._pinv_tall(jnp.asarray(G))) @ G, np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(pinv(jnp.asarray(G))) @ G, np.eye(2), atol=1e-12)
 
 
 # -- configuration ------------------------------------------------------------

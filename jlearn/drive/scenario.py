@@ -146,6 +146,7 @@ class DriveConfig:
     max_proj: int = 8
     w_gen: float = 0.2
     init_alpha: float = 50.0
+    update_D: bool = True
     pred_cutoff: float = 0.001
     phases: tuple = CHAPTER_PHASES
     start_s: float = 0.0
@@ -188,6 +189,8 @@ class DriveConfig:
             bad("w_gen", "must be in (0, 1)")
         if not (isinstance(self.init_alpha, (int, float)) and self.init_alpha > 0):
             bad("init_alpha", "must be > 0")
+        if not isinstance(self.update_D, bool):
+            bad("update_D", "must be a bool")
         if not (isinstance(self.pred_cutoff, (int, float)) and 0 <= self.pred_cutoff < 1):
             bad("pred_cutoff", "must be in [0, 1)")
         if not isinstance(self.phases, tuple) or not self.phases \
@@ -475,7 +478,8 @@ def fit_perception(cfg: DriveConfig, G):
     init_D = -2.0 * math.log(cfg.w_ref) / d2
     lcfg = lwpr.LWPRConfig(n_in=cfg.pca_dim, n_out=1, max_rfs=cfg.max_rfs, norm_in=norm_in,
                            norm_out=1.0, init_D=init_D, init_alpha=cfg.init_alpha,
-                           w_gen=cfg.w_gen, diag_only=True, meta=False, max_proj=cfg.max_proj)
+                           w_gen=cfg.w_gen, diag_only=True, meta=False, max_proj=cfg.max_proj,
+                           update_D=cfg.update_D)
     info = dict(norm_in=norm_in, d2_med=d2, init_D=init_D, n_pca_frames=int(G.shape[0]),
                 explained=float(np.sum(np.asarray(p.variances)) /
                                 np.sum(np.var(np.asarray(G, np.float64), axis=0, ddof=1))))

@@ -1,0 +1,216 @@
+"""Driving loop speed: ms per frame of the online loop, and frames/s with cars vmapped.
+
+One frame = render + Gist + PCA + LWPR predict (+ LWPR update on a manual
+frame) + car step, exactly `jlearn.drive.scenario.frame`, run as the
+scenario runs it (`run_chunk`: a jitted lax.scan over frames). The target
+(drive-design.md) is under 10 ms per frame on one CPU core.
+
+One CPU core (pins the process and turns XLA's threading off):
+    python benchmarks/drive_frame.py --cores 1 --cars 1
+The vmapped batches (each car with its own LWPR model, as the scenario's
+seeds; the lead runs the GPU part):
+    python benchmarks/drive_frame.py --cores 0 --cars 1 64 1024 --pca 256 32
+Prints a Markdown table and writes results/bench/drive_frame_<platform>.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import shlex
+import sys
+
+
+def _args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cores", type=int, default=1,
+                    help="pin to this many CPU cores and single-thread XLA when 1 (0: leave as is)")
+    ap.add_argument("--cars", type=int, nargs="+", default=[1], help="cars per call (1 = no vmap)")
+    ap.add_argument("--pca", type=int, nargs="+", default=[256], help="PCA dimensions (LWPR inputs)")
+    ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
+    ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")
+    ap.add_argument("--batch-frames", type=int, default=4, help="frames per timed call, vmapped cars")
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per row (after warm-up)")
+    ap.add_argument("--max-gb", type=float, default=None,
+                    help="skip batches whose LWPR states would exceed this (default: 60%% of RAM "
+                         "on CPU, none on accelerators)")
+    ap.add_argument("--out", default=None, help="output file (default results/bench/drive_frame_<platform>.md)")
+    return ap.parse_args(argv)
+
+
+ARGS = _args() if __name__ == "__main__" else None
+if ARGS is not None and ARGS.cores >= 1:
+    os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[:ARGS.cores]))
+    if ARGS.cores == 1:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import pathlib  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+from jlearn import gist, lwpr, pca  # noqa: E402
+from jlearn.drive import camera, car, scenario, track  # noqa: E402
+from jlearn.drive.scenario import DriveConfig, Phase  # noqa: E402
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def timed(fn, repeats):
+    """Wall and process-CPU seconds of each call, after two warm-up calls (compile)."""
+    jax.block_until_ready(fn())
+    jax.block_until_ready(fn())
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn())
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall), np.array(cpu)
+
+
+def setup(k: int, max_rfs):
+    """World, a PCA basis from 300 teacher frames and a trained LWPR model (the
+    cost per frame depends on shapes only: every RF slot is computed)."""
+    kw = {} if max_rfs is None else {"max_rfs": max_rfs}
+    cfg = DriveConfig(pca_dim=k, phases=(Phase("bench", laps=1.0, demo_corners=1000),), chunk=30,
+                      pca_laps=0.5, **kw)
+    worlds = scenario.make_worlds(cfg)
+    w = worlds["bench"]
+    c0 = car.from_pose(track.pose_at(w.trk, 0.0))
+    G, _ = scenario._teacher_scan_jit(cfg, 300, w, c0, scenario.teacher.init(cfg.teacher),
+                                      jax.random.PRNGKey(0))
+    per, lcfg, _ = scenario.fit_perception(cfg, G)
+    Z = jax.vmap(lambda g: pca.project(per.pca, g))(G)
+    ls = lwpr.fit(lcfg, lwpr.init(lcfg), Z, jnp.zeros((Z.shape[0], 1)))
+    return cfg, lcfg, w, per, ls
+
+
+def carry_for(cfg, w, ls, key):
+    pose = scenario.start_pose(cfg, w, key)
+    return scenario.phase_carry(cfg, cfg.phases[0], w, pose, ls, key)
+
+
+def components(cfg, lcfg, w, per, ls, repeats):
+    """ms per call of each stage alone (jitted), one car."""
+    pose = track.pose_at(w.trk, 1.0)
+    img = jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))(pose)
+    g = jax.jit(lambda i: gist.gist(cfg.gist, i))(img)
+    z = pca.project(per.pca, g)
+    y = jnp.zeros((1,))
+    stages = {
+        "render": lambda: jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))(pose),
+        "gist": lambda: jax.jit(lambda i: gist.gist(cfg.gist, i))(img),
+        "pca project": lambda: jax.jit(lambda gg: pca.project(per.pca, gg))(g),
+        "lwpr predict": lambda: jax.jit(lambda s, x: lwpr.predict(lcfg, s, x, cfg.pred_cutoff))(ls, z),
+        "lwpr update": lambda: jax.jit(lambda s, x: lwpr.update(lcfg, s, x, y))(ls, z),
+    }
+    out = {}
+    for name, fn in stages.items():
+        wall, cpu = timed(fn, max(repeats * 4, 20))
+        out[name] = (np.median(wall) * 1e3, np.median(cpu) * 1e3)
+    return out
+
+
+def main(a):
+    platform_name = jax.default_backend()
+    dev = jax.devices()[0]
+    total_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    max_gb = a.max_gb if a.max_gb is not None else (0.6 * total_gb if platform_name == "cpu" else 1e9)
+    rows, comp_rows, notes = [], [], []
+    for k in a.pca:
+        cfg, lcfg, w, per, ls = setup(k, a.max_rfs)
+        state_gb = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(ls)) / 2**30
+        if 1 in a.cars:
+            for name, (wm, cm) in components(cfg, lcfg, w, per, ls, a.repeats).items():
+                comp_rows.append((k, name, wm, cm))
+        for B in a.cars:
+            if B * state_gb > max_gb:
+                notes.append(f"PCA {k}, {B} cars skipped: LWPR states {B * state_gb:.1f} GB > {max_gb:.1f} GB")
+                continue
+            for manual in (True, False):
+                demo = jnp.asarray(1000 if manual else 0, jnp.int32)
+                learn = jnp.asarray(manual)
+                if B == 1:
+                    n = a.frames
+                    c = carry_for(cfg, w, ls, jax.random.PRNGKey(1))
+                    if not manual:
+                        c = c._replace(op=scenario.operator.init(True))
+                    fn = lambda c=c, n=n, demo=demo, learn=learn: scenario.run_chunk(  # noqa: E731
+                        cfg, lcfg, n, w, per, c, demo, learn)[1]["u_exec"]
+                else:
+                    n = a.batch_frames
+                    keys = jax.random.split(jax.random.PRNGKey(1), B)
+                    lsb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), ls)
+                    c = jax.vmap(lambda kk, l: carry_for(cfg, w, l, kk))(keys, lsb)
+                    if not manual:
+                        c = c._replace(op=jax.vmap(lambda _: scenario.operator.init(True))(keys))
+                    fn = lambda c=c, n=n, demo=demo, learn=learn: scenario.run_chunk_batch(  # noqa: E731
+                        cfg, lcfg, n, w, per, c, demo, learn)[1]["u_exec"]
+                wall, cpu = timed(fn, a.repeats)
+                fw = np.median(wall) / (n * B)
+                fc = np.median(cpu) / (n * B)
+                rows.append((k, B, "manual (predict + update)" if manual else "autonomous (predict)",
+                             n, fw * 1e3, np.min(wall) / (n * B) * 1e3, fc * 1e3, 1 / fw))
+                print(rows[-1], flush=True)
+                del c, fn
+    cmd = " ".join(shlex.quote(x) for x in ["python"] + sys.argv)
+    load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    cores = len(os.sched_getaffinity(0))
+    lines = [
+        "# Driving loop: ms per frame", "",
+        f"Command: `{cmd}`", "",
+        f"- platform: {platform_name}, device: {dev.device_kind}",
+        f"- CPU: {cpu_model()}, cores usable by this process: {cores} (of {os.cpu_count()})"
+        + (", XLA single-threaded" if a.cores == 1 else ""),
+        f"- jax {jax.__version__}, dtype {jnp.zeros(()).dtype}, camera {cfg.camera.size} x "
+        f"{cfg.camera.size}, Gist {gist.n_features(cfg.gist)} features, LWPR max_rfs "
+        f"{lcfg.max_rfs}, max_proj {lcfg.max_proj}, diag_only",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
+        f"load average at end: {load}",
+        "",
+        "One frame = `scenario.frame` (render + Gist + PCA + LWPR predict, + LWPR update "
+        "when manual, + teacher, operator, car step) inside the scenario's jitted scan. "
+        "Cost depends on shapes only (every RF slot is computed). Wall: elapsed; CPU: "
+        "process CPU time (all threads), the cost on a core of its own when the machine "
+        "is shared.", "",
+        "| PCA dims | cars | frame kind | frames per call | wall ms/frame (median) | "
+        "wall ms/frame (min) | CPU ms/frame (median) | frames/s (wall) |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for k, B, kind, n, wm, wmin, cm, fps in rows:
+        lines.append(f"| {k} | {B} | {kind} | {n} | {wm:.2f} | {wmin:.2f} | {cm:.2f} | {fps:.0f} |")
+    if comp_rows:
+        lines += ["", "Stages alone (one car, each jitted on its own; median ms per call):", "",
+                  "| PCA dims | stage | wall ms | CPU ms |", "|---:|---|---:|---:|"]
+        for k, name, wm, cm in comp_rows:
+            lines.append(f"| {k} | {name} | {wm:.2f} | {cm:.2f} |")
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    out = a.out or str(pathlib.Path(__file__).resolve().parents[1] / "results" / "bench" /
+                       f"drive_frame_{platform_name}.md")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        f.write(text)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main(ARGS)

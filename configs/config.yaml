@@ -2,14 +2,15 @@
 # reproduction: methods lm, naive, integrated (hybrid Jacobian) and integrated_model
 # (the chapter as written) are the sweep axis; inside each job 3 noise levels x 10 runs
 # are vmapped into one compiled program. The report is written over the sweep dir.
+# _self_ comes before the groups so that a group (experiment=drive) may set hydra.* itself.
 defaults:
   - jlearn_schema
+  - _self_
   - experiment: reach
   - arm: planar3
   - method: integrated
   - noise: paper
   - lwpr: reach
-  - _self_
 
 sweep_name: paper
 

@@ -14,6 +14,7 @@ import json
 import os
 import sys
 import time
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
@@ -206,10 +207,130 @@ class JLearnConf:
     resume: bool = True  # skip a job whose complete results (same config) are on disk
 
 
+# --------------------------------------------------------------------------- drive schema
+# The driving scenario's DriveConfig nests frozen dataclasses (car, camera, teacher, gist,
+# operator) and a tuple of Phase; its schema is generated from it, field by field, so that
+# every DriveConfig field is an `experiment.<field>` (nested: experiment.car.speed).
+
+_PRIMITIVES = (bool, int, float, str)
+DRIVE_EXTRA = (("name", str, "drive"), ("seeds", int, 1), ("seed", int, 0))
+
+
+def _hydra_type(hint: Any, value: Any) -> Any:
+    """The Hydra type of a field: its annotation when primitive (or Optional of one),
+    else the type of its default."""
+    t = None
+    if hint in _PRIMITIVES:
+        t = hint
+    else:
+        args = typing.get_args(hint)
+        if len(args) == 2 and type(None) in args:
+            other = args[0] if args[1] is type(None) else args[1]
+            if other in _PRIMITIVES:
+                return Optional[other]
+    if t is None:
+        t = type(value) if isinstance(value, _PRIMITIVES) else Any
+    return Optional[t] if value is None and t is not Any else t
+
+
+def _export(cls: type) -> type:
+    """Make a generated schema importable as jlearn.app.<name> (configs are pickled)."""
+    cls.__module__ = __name__
+    cls.__qualname__ = cls.__name__
+    globals()[cls.__name__] = cls
+    return cls
+
+
+def schema_of(cls: type, default: Any = None, name: Optional[str] = None) -> type:
+    """A structured-config dataclass mirroring dataclass `cls` (defaults from `default`)."""
+    try:
+        hints = typing.get_type_hints(cls)
+    except Exception:
+        hints = {}
+    specs = []
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        if default is not None:
+            v = getattr(default, f.name)
+        elif f.default is not dataclasses.MISSING:
+            v = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            v = f.default_factory()
+        else:
+            v = MISSING
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            sub = schema_of(type(v), v)
+            specs.append((f.name, sub, field(default_factory=sub)))
+        elif isinstance(v, (tuple, list)) and v and all(
+                dataclasses.is_dataclass(e) and not isinstance(e, type) for e in v):
+            sub = schema_of(type(v[0]))
+            items = [{g.name: getattr(e, g.name) for g in dataclasses.fields(e) if g.init}
+                     for e in v]
+            specs.append((f.name, List[sub],
+                          field(default_factory=lambda sub=sub, items=items:
+                                [sub(**d) for d in items])))
+        elif isinstance(v, (tuple, list)):
+            kinds = {type(e) for e in v}
+            et = kinds.pop() if len(kinds) == 1 and next(iter(kinds)) in _PRIMITIVES else Any
+            specs.append((f.name, List[et], field(default_factory=lambda v=v: list(v))))
+        elif v is MISSING:
+            specs.append((f.name, _hydra_type(hints.get(f.name), None) if hints.get(f.name)
+                          in _PRIMITIVES else Any, field(default=MISSING)))
+        else:
+            specs.append((f.name, _hydra_type(hints.get(f.name), v), field(default=v)))
+    return _export(dataclasses.make_dataclass(name or f"{cls.__name__}Schema", specs))
+
+
+def build_dataclass(cls: type, data: Dict[str, Any], default: Any = None) -> Any:
+    """Instantiate `cls` (nested dataclasses, tuples of dataclasses) from plain `data`."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if not f.init or f.name not in data:
+            continue
+        v = data[f.name]
+        if default is not None:
+            dv = getattr(default, f.name)
+        elif f.default is not dataclasses.MISSING:
+            dv = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            dv = f.default_factory()
+        else:
+            dv = None
+        if dataclasses.is_dataclass(dv) and isinstance(v, dict):
+            v = build_dataclass(type(dv), v, dv)
+        elif isinstance(dv, tuple) and dv and dataclasses.is_dataclass(dv[0]) and isinstance(
+                v, list):
+            v = tuple(build_dataclass(type(dv[0]), e) for e in v)
+        else:
+            v = _tuples(v)
+        kw[f.name] = v
+    return cls(**kw)
+
+
+def drive_schema() -> Optional[type]:
+    """The experiment=drive schema: DriveConfig's fields plus name, seeds, seed."""
+    try:
+        from jlearn.drive import scenario
+    except ImportError:
+        return None
+    base = schema_of(scenario.DriveConfig, scenario.DriveConfig(), "DriveConfigSchema")
+    names = {f.name for f in dataclasses.fields(base)}
+    clash = names & {n for n, _, _ in DRIVE_EXTRA}
+    if clash:
+        raise ConfigError(f"DriveConfig fields {sorted(clash)} clash with the experiment's own")
+    return _export(dataclasses.make_dataclass(
+        "DriveExperimentConf", [(n, t, field(default=d)) for n, t, d in DRIVE_EXTRA],
+        bases=(base,)))
+
+
 def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="jlearn_schema", node=JLearnConf)
     cs.store(group="experiment", name="reach_schema", node=ReachExperimentConf)
+    schema = drive_schema()
+    if schema is not None:
+        cs.store(group="experiment", name="drive_schema", node=schema)
 
 
 register_configs()
@@ -316,6 +437,8 @@ def load_npz(path: str):
 def signature(cfg: DictConfig) -> Dict[str, Any]:
     """The part of the config that determines a job's numbers."""
     c = OmegaConf.to_container(cfg, resolve=True)
+    if c.get("experiment", {}).get("name") == "drive":
+        return {"experiment": c["experiment"]}
     return {k: v for k, v in sorted(c.items()) if k not in NEUTRAL_KEYS and k != "sweep_name"}
 
 
@@ -448,8 +571,53 @@ def run_job(cfg: DictConfig) -> Dict[str, Any]:
     raise ConfigError(f"experiment.name must be reach or drive, got {name!r}")
 
 
+def to_drive_config(cfg: DictConfig):
+    """The static `scenario.DriveConfig` of a composed experiment=drive config."""
+    from jlearn.drive import scenario
+
+    data = OmegaConf.to_container(cfg.experiment, resolve=True)
+    for n, _, _ in DRIVE_EXTRA:
+        data.pop(n, None)
+    try:
+        return build_dataclass(scenario.DriveConfig, data, scenario.DriveConfig())
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+
+
+DRIVE_DONE = "done.json"
+
+
 def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
-    raise ConfigError("experiment=drive is not available in this version")
+    """The driving scenario: `scenario.run_experiment` into the job dir, seeds vmapped.
+
+    done.json (written atomically last) marks a complete run; a rerun with the same config
+    skips it."""
+    from jlearn.drive import scenario
+    import jax
+
+    dcfg = to_drive_config(cfg)
+    sig = signature(cfg)
+    done = os.path.join(out_dir, DRIVE_DONE)
+    if cfg.resume and os.path.exists(done):
+        try:
+            if json.load(open(done)).get("signature") == json.loads(json.dumps(sig)):
+                print(f"[jlearn] drive: complete results in {out_dir}, skipped")
+                return {"skipped": True, "path": out_dir}
+        except (OSError, ValueError):
+            pass
+    os.makedirs(out_dir, exist_ok=True)
+    e = cfg.experiment
+    t0 = time.time()
+    with jax.enable_x64(cfg.jax.x64):
+        summary = scenario.run_experiment(dcfg, out_dir, seeds=int(e.seeds),
+                                          key=jax.random.PRNGKey(int(e.seed)))
+    elapsed = time.time() - t0
+    save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
+    save_text(done, json.dumps({"signature": sig, "elapsed_s": elapsed,
+                                "date": time.strftime("%Y-%m-%d %H:%M:%S")}, indent=1))
+    print(f"[jlearn] drive: {e.seeds} seed(s), {elapsed:.1f} s -> {out_dir}")
+    return {"skipped": False, "path": out_dir, "elapsed_s": elapsed,
+            "table": summary.get("table")}
 
 
 # --------------------------------------------------------------------------- callback
@@ -491,6 +659,8 @@ class JLearnCallback(Callback):
                 setup_jax(JaxConf(**OmegaConf.to_container(config.jax)),
                           config.hydra.launcher.get("_target_"))
                 to_reach_config(config)
+            elif config.experiment.name == "drive":
+                to_drive_config(config)
         except ConfigError as e:  # Hydra turns callback exceptions into warnings: stop here
             raise SystemExit(f"jlearn: invalid config: {e}") from None
         if config.hydra.launcher.get("_target_") == BASIC_LAUNCHER and config.progress:

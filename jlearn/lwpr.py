@@ -369,11 +369,45 @@ def num_rfs(state: LWPRState) -> jax.Array:
 # --------------------------------------------------------------------------
 
 
+SMALL = 8  # axes up to this size are reduced by unrolled adds
+
+
+def _rsum(x, axis=-1, keepdims=False):
+    """Sum over one axis. Small axes are summed by unrolled adds, which keeps
+    the work inside one elementwise fusion (a separate reduction kernel per
+    sum costs more than the arithmetic at these sizes)."""
+    n = x.shape[axis]
+    if n > SMALL:
+        return jnp.sum(x, axis=axis, keepdims=keepdims)
+    out = jax.lax.index_in_dim(x, 0, axis, keepdims=keepdims)
+    for i in range(1, n):
+        out = out + jax.lax.index_in_dim(x, i, axis, keepdims=keepdims)
+    return out
+
+
+def _rmax(x, axis=-1):
+    """Max over one axis, unrolled for small axes (see _rsum)."""
+    n = x.shape[axis]
+    if n > SMALL:
+        return jnp.max(x, axis=axis)
+    out = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
+    for i in range(1, n):
+        out = jnp.maximum(out, jax.lax.index_in_dim(x, i, axis, keepdims=False))
+    return out
+
+
+def _matvec(A, v):
+    """(K, N, N) @ (K, N) -> (K, N)."""
+    if A.shape[-1] > SMALL:
+        return jnp.einsum("kij,kj->ki", A, v)
+    return _rsum(A * v[:, None, :], axis=-1)
+
+
 def _quad(cfg, D, dx):
     """q = dx^T D dx per RF (doc, update step 2)."""
     if cfg.diag_only:
-        return jnp.sum(D * dx * dx, axis=-1)
-    return jnp.einsum("ki,kij,kj->k", dx, D, dx)
+        return _rsum(D * dx * dx)
+    return _rsum(_matvec(D, dx) * dx)
 
 
 def _kernel(cfg, q):
@@ -422,6 +456,15 @@ def _project(cfg, U, P, z, rmask):
 
     U, P: (K, R, N); z: (K, N); rmask (K, R). Returns s (K, R) (0 in unused
     columns) and xres (K, R, N), the z_r of each stage."""
+    R = U.shape[-2]
+    if R <= SMALL:
+        s, xres, zr = [], [], z
+        for r in range(R):
+            sr = jnp.where(rmask[:, r], _rsum(U[:, r] * zr), 0.0)
+            s.append(sr)
+            xres.append(zr)
+            zr = zr - P[:, r] * sr[:, None]
+        return jnp.stack(s, axis=-1), jnp.stack(xres, axis=-2)
 
     def step(zr, inp):
         u, p, m = inp
@@ -439,7 +482,7 @@ def _pick(a, idx):
     """a[k, idx[k]] for a (K, R), by a one-hot sum (no gather)."""
     R = a.shape[-1]
     oh = jnp.arange(R)[None, :] == idx[:, None]
-    return jnp.sum(jnp.where(oh, a, 0.0), axis=-1)
+    return _rsum(jnp.where(oh, a, 0.0))
 
 
 def _n_eff(cfg, rf):
@@ -466,7 +509,7 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     derivok = rmask & (rf.n_data * om0 > 0.1)
     ok0 = derivok[:, 0]
     Ps = jnp.where(derivok, s / SSs2, 0.0)
-    h_lev = w * jnp.sum(Ps * s, axis=-1)
+    h_lev = w * _rsum(Ps * s)
     W = sum_w[:, 0]
     nd_R = _pick(rf.n_data, nR - 1)
     e_idx = jnp.where((nR > 1) & (nd_R <= 2 * n), nR - 2, nR - 1)
@@ -474,7 +517,7 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     T = jnp.minimum(1.0, (sum_e2 / (E + 1e-10)) ** 4)
     Pse = e[:, None] * Ps
     ecs2 = e_cv_star * e_cv_star
-    dJ1dw = (-E / W + ecs2 - jnp.sum(2.0 * Pse * rf.H + 2.0 * Ps * Ps * rf.rr, axis=-1)) / W
+    dJ1dw = (-E / W + ecs2 - _rsum(2.0 * Pse * rf.H + 2.0 * Ps * Ps * rf.rr)) / W
     dwdq, d2wdq2 = _kernel_derivs(cfg, w)
     M, D = rf.M, rf.D
     wW = w / W
@@ -486,20 +529,24 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
         tri = None
     else:
         tri = jnp.triu(jnp.ones((n, n), dtype=bool))
-        Mdx = jnp.einsum("kij,kj->ki", M, dx)
+        Mdx = _matvec(M, dx)
         dqdM = jnp.where(tri, 2.0 * Mdx[:, :, None] * dx[:, None, :], 0.0)
-        dJ2dM = 4.0 * g * jnp.einsum("kni,kim->knm", M, D)
+        if n > SMALL:
+            MD = jnp.einsum("kni,kim->knm", M, D)
+        else:
+            MD = _rsum(M[:, :, :, None] * D[:, None, :, :], axis=2)
+        dJ2dM = 4.0 * g * MD
         ex = lambda a: a[:, None, None]  # noqa: E731
     dwdM = ex(dwdq) * dqdM
     dJdM = ex(wW) * dJ2dM + dwdM * ex(dJ1dw)
     alpha, b, hm = rf.alpha, rf.b, rf.h
     Tx = ex(T)
     if cfg.meta:
-        sPse = jnp.sum(s * Pse, axis=-1, keepdims=True)
+        sPse = _rsum(s * Pse, keepdims=True)
         d2J1dw2 = (
             2.0 * (e * e * h_lev / w - ecs2 / W)
             + E / (W * W)
-            + jnp.sum(4.0 * (Pse / W[:, None] + Ps * sPse) * rf.H, axis=-1)
+            + _rsum(4.0 * (Pse / W[:, None] + Ps * sPse) * rf.H)
         ) / W
         if cfg.diag_only:
             d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * dx2
@@ -507,7 +554,7 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
         else:
             d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * (dx * dx)[:, None, :]
             Dmm = jnp.diagonal(D, axis1=1, axis2=2)
-            rowsq = jnp.sum(jnp.where(tri, M * M, 0.0), axis=-1)
+            rowsq = _rsum(jnp.where(tri, M * M, 0.0))
             d2J2dM2 = 4.0 * g * (Dmm[:, None, :] + rowsq[:, :, None] + M * M)
         d2JdM2 = ex(wW) * d2J2dM2 + d2wdM2 * ex(dJ1dw) + dwdM * dwdM * ex(d2J1dw2)
         aux = jnp.clip(cfg.meta_rate * Tx * dJdM * hm, -0.1, 0.1)
@@ -516,11 +563,11 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
         hm = hm * jnp.maximum(0.0, 1.0 - alpha * d2JdM2 * Tx) - alpha * Tx * dJdM
     dM = alpha * Tx * dJdM
     if cfg.diag_only:
-        maxM = jnp.max(jnp.abs(M), axis=-1)
+        maxM = _rmax(jnp.abs(M))
         big = dM > 0.1 * ex(maxM)
         upd = ~big
     else:
-        maxM = jnp.max(jnp.abs(jnp.where(tri, M, 0.0)), axis=(-2, -1))
+        maxM = _rmax(_rmax(jnp.abs(jnp.where(tri, M, 0.0))))
         big = (dM > 0.1 * ex(maxM)) & tri
         upd = (~big) & tri
         # Entries below the diagonal are not parameters: keep them as they were.
@@ -532,7 +579,10 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     if cfg.diag_only:
         D = M * M
     else:
-        D = jnp.einsum("kin,kim->knm", M, M)
+        if n > SMALL:
+            D = jnp.einsum("kin,kim->knm", M, M)
+        else:
+            D = _rsum(M[:, :, :, None] * M[:, :, None, :], axis=1)
     one_h = 1.0 - h_lev
     H = jnp.where(derivok, _forget(rf.H, rf.omega) + (w / one_h * e_cv_star * T)[:, None] * s,
                   rf.H)
@@ -575,7 +625,15 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     # Step 3b: incremental PLS.
     rmask = rs[None, :] < rf.n_reg[:, None]
     s_old, xres = _project(cfg, rf.U, rf.P, z, rmask)
-    e_cv = t[:, None] - jnp.cumsum(jnp.where(rmask, rf.beta * s_old, 0.0), axis=-1)
+    bs = jnp.where(rmask, rf.beta * s_old, 0.0)
+    if R <= SMALL:
+        acc, cols = 0.0, []
+        for r in range(R):
+            acc = acc + bs[:, r]
+            cols.append(t - acc)
+        e_cv = jnp.stack(cols, axis=-1)
+    else:
+        e_cv = t[:, None] - jnp.cumsum(bs, axis=-1)
     ytar = jnp.concatenate([t[:, None], e_cv[:, :-1]], axis=-1)
     om = rf.omega
     om3 = om[..., None]
@@ -583,7 +641,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     sum_w = jnp.where(rmask, _forget(rf.sum_w, om) + wc, rf.sum_w)
     # lambda_slow = 0.9 + 0.1 lambda = 1 - 0.1 omega
     SXY = _forget(rf.SXresYres, 0.1 * om3) + (wc * ytar)[..., None] * xres
-    nrm2 = jnp.sum(SXY * SXY, axis=-1)
+    nrm2 = _rsum(SXY * SXY)
     okn = nrm2 > 1e-24
     U = jnp.where(okn[..., None], SXY * jax.lax.rsqrt(jnp.where(okn, nrm2, 1.0))[..., None],
                   rf.U)
@@ -601,11 +659,10 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     SSYres = jnp.where(rmask, SSYres, rf.SSYres)
     beta = jnp.where(rmask, beta, rf.beta)
     om_R = _pick(om, rf.n_reg - 1)
-    SSp = _forget(rf.SSp, om_R) + jnp.sum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0),
-                                   axis=-1)
+    SSp = _forget(rf.SSp, om_R) + _rsum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0))
     s_new, _ = _project(cfg, U, P, z, rmask)
     n_eff = _n_eff(cfg, rf)  # uses the old n_data (before step f)
-    yhat = jnp.sum(jnp.where(rs[None, :] < n_eff[:, None], beta * s_new, 0.0), axis=-1)
+    yhat = _rsum(jnp.where(rs[None, :] < n_eff[:, None], beta * s_new, 0.0))
     e = t - yhat
     e_cv_star = jnp.where(n_eff > 0, _pick(e_cv, n_eff - 1), t)
     err_ok = rf.n_data[:, 0] * om[:, 0] > 0.1
@@ -713,7 +770,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
 
     rf3 = jax.tree_util.tree_map(put, rf2, fresh)
     tr = rf2.D if cfg.diag_only else jnp.diagonal(rf2.D, axis1=1, axis2=2)
-    tr = jnp.sum(tr, axis=-1)
+    tr = _rsum(tr)
     prune = (~need) & (w2 > cfg.w_prune)
     # Remove the narrower of the two (larger trace(D)), as the doc chooses.
     victim = jnp.where(tr[i1] > tr[i2], i1, i2)
@@ -758,18 +815,48 @@ def update(cfg: LWPRConfig, state: LWPRState, x, y):
     return new, jnp.where(finite, y_pred, 0.0)
 
 
-def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
-    """Learn a stream of samples X (T, n_in), Y (T, n_out) in order (lax.scan)."""
+def _pack(rfs: RFState):
+    """RFState -> (floats (O, K, F), ints (O, K, 3)): the scan in `fit` carries
+    two arrays instead of 28, so each step writes two buffers (one fusion
+    each) instead of one buffer (and a defensive copy) per field."""
+    O, K = rfs.active.shape
+    fl = [a.reshape(O, K, -1) for a in rfs if jnp.issubdtype(a.dtype, jnp.floating)]
+    ints = jnp.stack([rfs.active.astype(jnp.int32), rfs.trustworthy.astype(jnp.int32),
+                      rfs.n_reg], axis=-1)
+    return jnp.concatenate(fl, axis=-1), ints
 
-    def step(st, xy):
+
+def _unpack(like: RFState, packed):
+    """Inverse of _pack, with the shapes of `like`."""
+    fl, ints = packed
+    out, off = {}, 0
+    for name, a in zip(RFState._fields, like):
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            size = int(np.prod(a.shape[2:], dtype=np.int64))
+            out[name] = fl[..., off:off + size].reshape(a.shape)
+            off += size
+    out["active"] = ints[..., 0] > 0
+    out["trustworthy"] = ints[..., 1] > 0
+    out["n_reg"] = ints[..., 2]
+    return RFState(**out)
+
+
+def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
+    """Learn a stream of samples X (T, n_in), Y (T, n_out) in order (lax.scan);
+    the same result as calling `update` on each sample."""
+    like = state.rfs
+
+    def step(carry, xy):
+        packed, rest = carry
+        st = LWPRState(_unpack(like, packed), *rest)
         st, _ = update(cfg, st, xy[0], xy[1])
-        return st, None
+        return (_pack(st.rfs), tuple(st[1:])), None
 
     dt = _fdtype()
     X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))
     Y = jnp.asarray(Y, dt).reshape((-1, cfg.n_out))
-    state, _ = jax.lax.scan(step, state, (X, Y))
-    return state
+    (packed, rest), _ = jax.lax.scan(step, (_pack(state.rfs), tuple(state[1:])), (X, Y))
+    return LWPRState(_unpack(like, packed), *rest)
 
 
 # --------------------------------------------------------------------------
@@ -789,7 +876,7 @@ def _local_sub(cfg, rf, xn, cutoff):
     s, _ = _project(cfg, rf.U, rf.P, xn[None, :] - rf.x0, rmask)
     n_eff = _n_eff(cfg, rf)
     emask = rs[None, :] < n_eff[:, None]
-    yloc = rf.beta0 + jnp.sum(jnp.where(emask, rf.beta * s, 0.0), axis=-1)
+    yloc = rf.beta0 + _rsum(jnp.where(emask, rf.beta * s, 0.0))
     return dx, w, mask, s, n_eff, emask, yloc
 
 
@@ -801,7 +888,7 @@ def _predict_sub(cfg, rf, xn, cutoff):
     sw_safe = jnp.where(any_, sw, 1.0)
     y = jnp.where(any_, swy / sw_safe, 0.0)
     idx = jnp.maximum(n_eff - 1, 0)
-    lev = jnp.sum(jnp.where(emask, s * s / rf.SSs2, 0.0), axis=-1)
+    lev = _rsum(jnp.where(emask, s * s / rf.SSs2, 0.0))
     sig2 = _pick(rf.sum_e_cv2, idx) / (_pick(rf.sum_w, idx) - rf.SSp) * (1.0 + w * lev)
     var = (jnp.sum(jnp.where(mask, w * sig2, 0.0))
            + jnp.sum(jnp.where(mask, w * yloc * yloc, 0.0)) - swy * y)
@@ -829,7 +916,7 @@ def _slope(cfg, rf, emask):
 
     def step(g, inp):
         u, p, bt = inp
-        a = bt - jnp.sum(p * g, axis=-1)
+        a = bt - _rsum(p * g)
         return g + a[:, None] * u, None
 
     g0 = jnp.zeros(rf.c.shape, rf.c.dtype)
@@ -848,7 +935,7 @@ def _jacobian_sub(cfg, rf, xn, cutoff):
     y = jnp.where(any_, jnp.sum(wm * yloc) / sw_safe, 0.0)
     q = _quad(cfg, rf.D, dx)
     dwdq, _ = _kernel_derivs(cfg, _kernel(cfg, q))
-    Ddx = rf.D * dx if cfg.diag_only else jnp.einsum("kij,kj->ki", rf.D, dx)
+    Ddx = rf.D * dx if cfg.diag_only else _matvec(rf.D, dx)
     dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
     slope = _slope(cfg, rf, emask)
     num = jnp.sum(yloc[:, None] * dwdx + wm[:, None] * jnp.where(mask[:, None], slope, 0.0),

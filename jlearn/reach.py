@@ -215,6 +215,7 @@ class _State(NamedTuple):
     out_reached: jax.Array
     out_upd: jax.Array
     out_rfs: jax.Array
+    out_overflow: jax.Array  # LWPR's n_overflow when the last target finished
 
 
 def _float():
@@ -294,7 +295,8 @@ def ascend(cfg: ReachConfig, model, x_d):
         x = jnp.where(found, x, x + dx)
         return x, lo, hi, found
 
-    x, lo, hi, found = jax.lax.fori_loop(0, cfg.ascent_steps, step, (x_d, x_d, x_d, jnp.array(False)))
+    x, lo, hi, found = jax.lax.fori_loop(0, cfg.ascent_steps, step, (x_d, x_d, x_d, jnp.array(False)),
+                                         unroll=True)
     # The last step's landing point has not been tested yet.
     last_ok = ~found & (f(x) >= L)
     hi = jnp.where(last_ok, x, hi)
@@ -306,7 +308,7 @@ def ascend(cfg: ReachConfig, model, x_d):
         up = f(mid) >= L
         return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
 
-    lo, hi = jax.lax.fori_loop(0, cfg.bisect_steps, bisect, (lo, hi))
+    lo, hi = jax.lax.fori_loop(0, cfg.bisect_steps, bisect, (lo, hi), unroll=True)
     return jnp.where(found, hi, x)
 
 
@@ -413,7 +415,8 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
         k_noise=k_noise, targets=targets,
         out_moves=jnp.zeros((T,), jnp.int32), out_error=jnp.zeros((T,), dt),
         out_true=jnp.zeros((T,), dt), out_reached=jnp.zeros((T,), bool),
-        out_upd=jnp.zeros((T,), jnp.int32), out_rfs=jnp.zeros((T,), jnp.int32))
+        out_upd=jnp.zeros((T,), jnp.int32), out_rfs=jnp.zeros((T,), jnp.int32),
+        out_overflow=jnp.asarray(0, jnp.int32))
 
 
 def _step(cfg: ReachConfig, s: _State) -> _State:
@@ -487,13 +490,19 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
                 lms = lms._replace(lam=jnp.where(last_probe, jnp.asarray(cfg.lam0, lms.lam.dtype), lms.lam))
     phase = jnp.asarray(phase, jnp.int32)
 
-    # Target bookkeeping.
+    # Target bookkeeping. A finished run (t == T) records nothing more, so
+    # that batched lanes can keep stepping without a select on the state.
     moves_t = s.moves_t + 1
-    done = (err <= cfg.tol) | (moves_t >= cfg.max_moves)
     t = s.t
-    rec = lambda buf, v: buf.at[t].set(jnp.where(done, v, buf[t]))
-    n_rfs = jnp.sum(lwpr.num_rfs(model)).astype(jnp.int32) if cfg.learns else jnp.asarray(0, jnp.int32)
+    done = ((err <= cfg.tol) | (moves_t >= cfg.max_moves)) & (t < T)
+    rec = lambda buf, v: buf.at[t].set(jnp.where(done, v, buf[jnp.minimum(t, T - 1)]), mode="drop")
+    if cfg.learns:
+        n_rfs = jnp.sum(lwpr.num_rfs(model)).astype(jnp.int32)
+        n_over = jnp.sum(model.n_overflow).astype(jnp.int32)
+    else:
+        n_rfs = n_over = jnp.asarray(0, jnp.int32)
     out = dict(
+        out_overflow=jnp.where(done & (t == T - 1), n_over, s.out_overflow),
         out_moves=rec(s.out_moves, moves_t), out_error=rec(s.out_error, err),
         out_true=rec(s.out_true, jnp.sqrt(jnp.sum((x_d - x_true) ** 2))),
         out_reached=rec(s.out_reached, err <= cfg.tol), out_upd=rec(s.out_upd, n_upd),
@@ -516,12 +525,10 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
 
 def _result(cfg: ReachConfig, s: _State) -> ReachResult:
     cluster = jnp.tile(jnp.arange(cfg.n_clusters, dtype=jnp.int32), cfg.n_per_cluster)
-    n_over = (jnp.sum(s.model.n_overflow).astype(jnp.int32) if cfg.learns
-              else jnp.asarray(0, jnp.int32))
     return ReachResult(
         moves=s.out_moves, error=s.out_error, true_error=s.out_true, reached=s.out_reached,
         n_updates=s.out_upd, n_rfs=s.out_rfs, targets=s.targets, cluster=cluster,
-        n_overflow=n_over)
+        n_overflow=s.out_overflow)
 
 
 def _check_sigma(sigma):
@@ -567,9 +574,10 @@ PROGRESS_EVERY = 10  # targets between progress reports
 def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
     """(S, R) lanes: vmap over sigmas of vmap over keys, one batched movement loop.
 
-    The loop runs while any lane has targets left; finished lanes keep their
-    state (masked), which is what vmap of a while_loop does, made explicit so
-    that one progress report covers all lanes.
+    The loop runs while any lane has targets left. A finished lane keeps
+    stepping (lanes of a vmap do the same work anyway) but records nothing
+    more (see _step), so no select over the whole state is needed; one
+    progress report covers all lanes.
     """
     T = cfg.n_targets
     lanes = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, None)), in_axes=(None, 0))
@@ -578,10 +586,7 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
 
     def body(c):
         s, last = c
-        new = step(s)
-        live = s.t < T
-        s = jax.tree.map(lambda nw, od: jnp.where(live.reshape(live.shape + (1,) * (nw.ndim - 2)), nw, od),
-                         new, s)
+        s = step(s)
         if with_progress:
             tmin = jnp.min(s.t)
             bucket = tmin // PROGRESS_EVERY

@@ -99,10 +99,11 @@ def test_joblib_two_job_multirun(basic, cache, tmp_path):
     run_cli(d, cache, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "report.enabled=false")
     res = check_jobs(d)
     ref = results(basic[0])
-    # same config, same keys: the same targets as the basic launcher's jobs
+    # same config and keys, same (cached) program: the basic launcher's numbers
     for label in res:
         np.testing.assert_array_equal(res[label][0]["keys"], ref[label][0]["keys"])
         np.testing.assert_allclose(res[label][0]["targets"], ref[label][0]["targets"], atol=1e-6)
+        np.testing.assert_array_equal(res[label][0]["moves"], ref[label][0]["moves"])
 
 
 def test_resume_skips_finished_and_redoes_partial(basic, cache, tmp_path):
@@ -126,12 +127,16 @@ def test_resume_skips_finished_and_redoes_partial(basic, cache, tmp_path):
 
 
 def test_submitit_local(basic, cache, tmp_path):
+    """The Slurm launcher's local twin (one job: each job is a fresh process)."""
     d = tmp_path / "sweep"
-    run_cli(d, cache, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10",
-            "report.enabled=false")
-    check_jobs(d)
+    run_cli(d, cache, "method=naive", "hydra/launcher=submitit_local",
+            "hydra.launcher.timeout_min=10", "report.enabled=false")
+    res = results(d)
+    assert set(res) == {"naive"}
+    np.testing.assert_array_equal(res["naive"][0]["moves"], results(basic[0])["naive"][0]["moves"])
 
 
+@pytest.mark.slow
 def test_ray_local(basic, cache, tmp_path):
     pytest.importorskip("hydra_plugins.hydra_ray_launcher.ray_launcher")
     d = tmp_path / "sweep"

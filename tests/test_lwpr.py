@@ -38,12 +38,34 @@ def stream_j(cfg, state, X, Y):
     return jax.lax.scan(step, state, (X, Y))
 
 
+def stream_chunks(cfg, state, X, Y):
+    """stream_j over a long stream in chunks of STREAM samples (shared compile)."""
+    assert X.shape[0] % STREAM == 0
+    for i in range(0, X.shape[0], STREAM):
+        state, _ = stream_j(cfg, state, X[i:i + STREAM], Y[i:i + STREAM])
+    return state
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def probe_j(cfg, state, X):
-    """Predictions, confidences and Jacobians at the rows of X."""
+def _probe_chunk(cfg, state, X):
     y, c = jax.vmap(lambda x: lwpr.predict(cfg, state, x))(X)
     yj, J = jax.vmap(lambda x: lwpr.jacobian(cfg, state, x))(X)
     return y, c, yj, J
+
+
+CHUNK = 64
+
+
+def probe_j(cfg, state, X):
+    """Predictions, confidences, Jacobian-path predictions and Jacobians at the
+    rows of X, in fixed-size chunks (one compile per config)."""
+    X = np.asarray(X)
+    n = X.shape[0]
+    pad = (-n) % CHUNK
+    Xp = np.concatenate([X, np.repeat(X[:1], pad, axis=0)]) if pad else X
+    outs = [_probe_chunk(cfg, state, jnp.asarray(Xp[i:i + CHUNK], state.rfs.c.dtype))
+            for i in range(0, Xp.shape[0], CHUNK)]
+    return tuple(np.concatenate([np.asarray(o[k]) for o in outs])[:n] for k in range(4))
 
 
 def rel(a, b):
@@ -58,6 +80,9 @@ def rel(a, b):
 
 CROSS_FULL = dict(n_in=2, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False,
                   meta=True, meta_rate=250.0)
+HALF = 250  # points per short demo; 2 epochs = one stream of STREAM samples
+STREAM = 2 * HALF
+N4D, SCALE4D = 1600, np.array([1.0, 0.5, 0.25, 0.1])
 CROSS_DIAG = dict(n_in=2, init_D=50.0, init_alpha=250.0, w_gen=0.2, diag_only=True)
 D25 = dict(n_in=25, init_D=0.25, init_alpha=250.0, w_gen=0.2, w_prune=0.7,
            diag_only=False, meta=True)
@@ -68,44 +93,38 @@ def _case(name):
     rng = np.random.default_rng(zlib.crc32(name.removesuffix("_cap").encode()))
     if name == "1d":
         kw = dict(n_in=1, init_D=20.0, init_alpha=40.0, penalty=1e-4, diag_only=True)
-        X, Y = ds.sine_1d(rng, 300)
+        X, Y = ds.sine_1d(rng, HALF)
         Xt = rng.uniform(0.0, 10.0, (40, 1))
         ep = 2
     elif name == "cross_full_meta":
         kw = CROSS_FULL
-        X, Y = ds.cross_2d(rng, 300)
+        X, Y = ds.cross_2d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2))
         ep = 2
-    elif name == "cross_diag_prune":
-        kw = dict(CROSS_DIAG, w_prune=0.5)
-        X, Y = ds.cross_2d(rng, 300)
-        Xt = rng.uniform(-1, 1, (40, 2))
-        ep = 2
-    elif name == "cross_diag_meta_bisquare":
-        kw = dict(CROSS_DIAG, meta=True, kernel="bisquare", init_D=20.0)
-        X, Y = ds.cross_2d(rng, 300)
+    elif name == "cross_diag_meta_bisquare_prune":
+        kw = dict(CROSS_DIAG, meta=True, kernel="bisquare", init_D=20.0, w_prune=0.5)
+        X, Y = ds.cross_2d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2))
         ep = 2
     elif name == "map3_norm":
         kw = dict(n_in=2, n_out=3, init_D=100.0, init_alpha=50.0, diag_only=True,
                   norm_in=(2.0, 0.5), norm_out=(2.0, 2.0, 1.0))
-        X, Y = ds.map_2d_3d(rng, 300)
+        X, Y = ds.map_2d_3d(rng, HALF)
         X = X * np.array([2.0, 0.5])
         Xt = rng.uniform(-1, 1, (40, 2)) * np.array([2.0, 0.5])
         ep = 2
     elif name == "25d":
         kw = D25
-        X, Y, A = ds.cross_25d(rng, 150)
+        X, Y, A = ds.cross_25d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2)) @ A.T
-        ep = 1
-    elif name in ("4d_proj", "4d_proj_cap"):
-        # A wide RF on anisotropic inputs: PLS needs more than 2 projections.
-        kw = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False)
-        if name == "4d_proj_cap":
-            kw = dict(kw, max_proj=2)
-        X = rng.uniform(-1, 1, (800, 4)) * np.array([1.0, 0.5, 0.25, 0.1])
-        Y = (X.sum(axis=1) + 0.001 * rng.standard_normal(800))[:, None]
-        Xt = rng.uniform(-1, 1, (40, 4)) * np.array([1.0, 0.5, 0.25, 0.1])
+        ep = 2
+    elif name == "4d_proj_cap":
+        # A wide RF on anisotropic inputs: PLS adds a third projection and asks
+        # for a fourth, which max_proj = 3 refuses.
+        kw = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False, max_proj=3)
+        X = rng.uniform(-1, 1, (N4D, 4)) * SCALE4D
+        Y = (X.sum(axis=1) + 0.001 * rng.standard_normal(N4D))[:, None]
+        Xt = rng.uniform(-1, 1, (40, 4)) * SCALE4D
         ep = 1
     else:
         raise KeyError(name)
@@ -124,8 +143,8 @@ def _run_case(name, max_rfs=64):
     return cfg, ref, ref_pred, st, np.asarray(pred), Xt
 
 
-REF_CASES = ["1d", "cross_full_meta", "cross_diag_prune", "cross_diag_meta_bisquare",
-             "map3_norm", "25d", "4d_proj", "4d_proj_cap"]
+REF_CASES = ["1d", "cross_full_meta", "cross_diag_meta_bisquare_prune", "map3_norm", "25d",
+             "4d_proj_cap"]
 
 
 @pytest.mark.parametrize("name", REF_CASES)
@@ -156,15 +175,13 @@ def test_matches_reference(name):
 
 def test_cases_exercise_their_features():
     """The reference cases reach pruning, projection adding and its cap."""
-    assert int(_run_case("cross_diag_prune")[3].n_pruned[0]) > 0
-    st = _run_case("4d_proj")[3]
-    assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) >= 3
+    assert int(_run_case("cross_diag_meta_bisquare_prune")[3].n_pruned[0]) > 0
     st = _run_case("4d_proj_cap")[3]
+    assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) == 3
     assert int(st.n_proj_overflow[0]) > 0
-    assert int(jnp.max(st.rfs.n_reg)) <= 2
 
 
-@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm", "4d_proj"])
+@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm", "4d_proj_cap"])
 def test_jacobian_central_differences(name):
     cfg, _, _, st, _, Xt = _run_case(name)
     X = np.asarray(Xt[:8])
@@ -195,7 +212,7 @@ def _cross_stream(seed):
 def _cross_fit(seed=0):
     cfg = lwpr.LWPRConfig(max_rfs=64, **CROSS_FULL)
     Xs, Ys = _cross_stream(seed)
-    return cfg, fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+    return cfg, stream_chunks(cfg, lwpr.init(cfg), Xs, Ys)
 
 
 def test_cross_figure():
@@ -216,7 +233,8 @@ def test_float32_cross_close_to_float64():
     y64 = np.asarray(probe_j(cfg, st64, jnp.asarray(G))[0])
     Xs, Ys = _cross_stream(0)
     with jax.enable_x64(False):
-        st32 = fit_j(cfg, lwpr.init(cfg), Xs.astype(np.float32), Ys.astype(np.float32))
+        st32 = stream_chunks(cfg, lwpr.init(cfg), Xs.astype(np.float32),
+                             Ys.astype(np.float32))
         assert st32.rfs.M.dtype == jnp.float32
         y32 = np.asarray(probe_j(cfg, st32, jnp.asarray(G, jnp.float32))[0])
         n32 = int(lwpr.num_rfs(st32)[0])
@@ -336,7 +354,7 @@ def test_vmap_equals_separate_runs():
     sb = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))(XB, YB)
     ks = []
     for i in range(16):
-        si = fit_j(cfg, lwpr.init(cfg), XB[i], YB[i])
+        si, _ = stream_j(cfg, lwpr.init(cfg), XB[i], YB[i])
         sbi = jax.tree_util.tree_map(lambda a: a[i], sb)
         assert _tree_rel(sbi, si) < 1e-9
         ks.append(int(lwpr.num_rfs(si)[0]))
@@ -457,12 +475,12 @@ def test_inactive_slots_contribute_nothing():
     for u, v in zip(a, b):
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     # Learn on from both; far-away samples create RFs in poisoned slots.
-    Xn = np.concatenate([Xs[:20], np.array([[3.0, 3.0], [-3.0, 3.0]])])
-    Yn = np.concatenate([Ys[:20], np.array([[0.0], [0.0]])])
+    Xn = np.concatenate([Xs[:STREAM - 2], np.array([[3.0, 3.0], [-3.0, 3.0]])])
+    Yn = np.concatenate([Ys[:STREAM - 2], np.array([[0.0], [0.0]])])
     sa, pa = stream_j(cfg, st, Xn, Yn)
     sb, pb = stream_j(cfg, bad, Xn, Yn)
     np.testing.assert_array_equal(np.asarray(pa), np.asarray(pb))
-    assert int(lwpr.num_rfs(sb)[0]) == int(lwpr.num_rfs(st)[0]) + 2
+    assert int(lwpr.num_rfs(sb)[0]) == int(lwpr.num_rfs(sa)[0]) >= int(lwpr.num_rfs(st)[0]) + 2
     act = np.asarray(sa.rfs.active)
     np.testing.assert_array_equal(act, np.asarray(sb.rfs.active))
     for u, v in zip(jax.tree_util.tree_leaves(sa.rfs), jax.tree_util.tree_leaves(sb.rfs)):

@@ -289,46 +289,43 @@ def test_pca_facts(small_run):
     assert lcfg.norm_in == pytest.approx(info["norm_in"]) and lcfg.n_in == 32
 
 
-def _frame_inputs(small_run, seed):
-    world = small_run["worlds"]["alone"]
-    ph = SMALL.phases[1]
-    key = jax.random.PRNGKey(seed)
-    pose = scenario.start_pose(SMALL, world, key)
-    c = scenario.phase_carry(SMALL, ph, world, pose, small_run["lwpr_state"], key)
-    # manual frame (not released, learning on) so that the update runs too
-    c = c._replace(op=operator.init(False))
-    return world, c
+def _close(a, b, what):
+    np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=2e-4, atol=2e-4,
+                               err_msg=what)
 
 
 def test_jit_step_equals_eager_step(small_run):
+    """Eager `frame` (op by op) reproduces the jitted scan's first frame of the
+    demonstration (manual, training) and of the evaluation (autonomous)."""
+    per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
     with jax.enable_x64(False):
-        world, c = _frame_inputs(small_run, 5)
-        per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
-        args = (world, per, c, jnp.asarray(99, jnp.int32), jnp.asarray(True))
-        c1, r1 = jax.jit(scenario.frame, static_argnums=(0, 1))(SMALL, lcfg, *args)
-        with jax.disable_jit():
-            c2, r2 = scenario.frame(SMALL, lcfg, *args)
-    assert bool(r1["trained"]) and bool(r2["trained"])
-    for k in r1:
-        np.testing.assert_allclose(np.asarray(r1[k], float), np.asarray(r2[k], float),
-                                   rtol=2e-4, atol=2e-4, err_msg=k)
-    for a, b in zip(jax.tree_util.tree_leaves(c1), jax.tree_util.tree_leaves(c2)):
-        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float),
-                                   rtol=2e-4, atol=2e-4)
+        for name, n in (("demo", 1), ("alone", 1)):
+            ph = {p.name: p for p in SMALL.phases}[name]
+            world = small_run["worlds"][name]
+            c = small_run["starts"][name]
+            args = (jnp.asarray(ph.demo_corners, jnp.int32), jnp.asarray(ph.learn))
+            for t in range(n):
+                c, r = scenario.frame(SMALL, lcfg, world, per, c, *args)
+                for k in r:
+                    _close(r[k], small_run["phases"][name][k][0, t], f"{name} frame {t}: {k}")
+    assert bool(small_run["phases"]["demo"]["trained"][0, 0])
+    assert not bool(small_run["phases"]["alone"]["trained"][0, 0])
 
 
 def test_vmapped_frames_equal_separate_frames(small_run):
+    """One vmapped frame over two cars (the starts of both phases, with their
+    own phase flags) equals each car's frame in its own jitted scan."""
+    per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
+    names = ("demo", "alone")
+    ph = {p.name: p for p in SMALL.phases}
     with jax.enable_x64(False):
-        per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
-        w, ca = _frame_inputs(small_run, 6)
-        _, cb = _frame_inputs(small_run, 7)
-        d, learn = jnp.asarray(99, jnp.int32), jnp.asarray(True)
-        one = jax.jit(scenario.frame, static_argnums=(0, 1))
-        sep = [one(SMALL, lcfg, w, per, c, d, learn)[1] for c in (ca, cb)]
-        both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), ca, cb)
+        both = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]),
+                                      *(small_run["starts"][n] for n in names))
+        demo = jnp.asarray([ph[n].demo_corners for n in names], jnp.int32)
+        learn = jnp.asarray([ph[n].learn for n in names])
+        world = small_run["worlds"]["demo"]
         f = functools.partial(scenario.frame, SMALL, lcfg)
-        _, rb = jax.jit(jax.vmap(f, in_axes=(None, None, 0, None, None)))(w, per, both, d, learn)
-    for k in rb:
-        for i in range(2):
-            np.testing.assert_allclose(np.asarray(rb[k][i], float), np.asarray(sep[i][k], float),
-                                       rtol=2e-4, atol=2e-4, err_msg=k)
+        _, rb = jax.jit(jax.vmap(f, in_axes=(None, None, 0, 0, 0)))(world, per, both, demo, learn)
+    for i, n in enumerate(names):
+        for k in rb:
+            _close(rb[k][i], small_run["phases"][n][k][0, 0], f"{n}: {k}")

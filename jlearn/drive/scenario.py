@@ -542,7 +542,9 @@ def run_phase(cfg, lcfg, world, per, carry, ph: Phase, batched: bool, log=None):
 
 def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
     """The whole protocol: teacher laps -> PCA -> phases. Returns a dict with
-    'phases' {name: records (seeds, T) per field}, 'lwpr_cfg', 'info', 'timing'."""
+    'phases' {name: records (seeds, T) per field}, 'starts' {name: Carry at
+    the phase's first frame}, 'lwpr_cfg', 'lwpr_state' (at the end),
+    'perception', 'worlds', 'info' (PCA facts), 'timing'."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"run_scenario: seeds must be an int >= 1, got {seeds!r}")
     key = jax.random.PRNGKey(0) if key is None else key
@@ -561,7 +563,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
     ls = lwpr.init(lcfg)
     if batched:
         ls = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (seeds,) + a.shape), ls)
-    out, prev, carry = {}, None, None
+    out, starts, prev, carry = {}, {}, None, None
     timing = {}
     for pi, ph in enumerate(cfg.phases):
         world = worlds[ph.name]
@@ -576,6 +578,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
         lsb = ls if batched else jax.tree_util.tree_map(lambda a: a[None], ls)
         cb = jax.vmap(lambda p, l, k: phase_carry(cfg, ph, world, p, l, k))(poses, lsb, pk)
         carry = cb if batched else jax.tree_util.tree_map(lambda a: a[0], cb)
+        starts[ph.name] = carry
         t = time.time()
         carry, rec = run_phase(cfg, lcfg, world, per, carry, ph, batched, log)
         timing[ph.name] = time.time() - t
@@ -588,7 +591,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
         prev = ph
     timing["total"] = time.time() - t_start
     return dict(phases=out, lwpr_cfg=lcfg, info=info, timing=timing, worlds=worlds,
-                lwpr_state=ls, perception=per)
+                lwpr_state=ls, perception=per, starts=starts)
 
 
 # --------------------------------------------------------------------------
@@ -683,10 +686,23 @@ def main(argv=None):
     ap.add_argument("--out", default="results/drive", help="output folder")
     ap.add_argument("--seeds", type=int, default=1, help="seeds run as one vmapped batch")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="override DriveConfig fields, e.g. --set w_ref=0.1 max_rfs=300")
     ap.add_argument("--replot", action="store_true",
                     help="only redraw the figures from OUT/drive_raw.npz")
     a = ap.parse_args(argv)
     cfg = DriveConfig.fast() if a.fast else DriveConfig()
+    if a.set:
+        import ast
+
+        kw = {}
+        for item in a.set:
+            k, _, v = item.partition("=")
+            try:
+                kw[k] = ast.literal_eval(v)
+            except (ValueError, SyntaxError):
+                kw[k] = v
+        cfg = dataclasses.replace(cfg, **kw)
     if a.replot:
         print(figures(cfg, load_raw(os.path.join(a.out, "drive_raw.npz")), a.out))
         return

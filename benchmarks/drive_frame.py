@@ -113,12 +113,17 @@ def components(cfg, lcfg, w, per, ls, repeats):
     g = jax.jit(lambda i: gist.gist(cfg.gist, i))(img)
     z = pca.project(per.pca, g)
     y = jnp.zeros((1,))
+    f_render = jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))
+    f_gist = jax.jit(lambda i: gist.gist(cfg.gist, i))
+    f_pca = jax.jit(lambda gg: pca.project(per.pca, gg))
+    f_pred = jax.jit(lambda s, x: lwpr.predict(lcfg, s, x, cfg.pred_cutoff))
+    f_upd = jax.jit(lambda s, x: lwpr.update(lcfg, s, x, y))
     stages = {
-        "render": lambda: jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))(pose),
-        "gist": lambda: jax.jit(lambda i: gist.gist(cfg.gist, i))(img),
-        "pca project": lambda: jax.jit(lambda gg: pca.project(per.pca, gg))(g),
-        "lwpr predict": lambda: jax.jit(lambda s, x: lwpr.predict(lcfg, s, x, cfg.pred_cutoff))(ls, z),
-        "lwpr update": lambda: jax.jit(lambda s, x: lwpr.update(lcfg, s, x, y))(ls, z),
+        "render": lambda: f_render(pose),
+        "gist": lambda: f_gist(img),
+        "pca project": lambda: f_pca(g),
+        "lwpr predict": lambda: f_pred(ls, z),
+        "lwpr update": lambda: f_upd(ls, z),
     }
     out = {}
     for name, fn in stages.items():

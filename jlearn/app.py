@@ -12,7 +12,6 @@ at composition; `__post_init__` range-checks every value before anything imports
 import dataclasses
 import json
 import os
-import sys
 import time
 import typing
 from dataclasses import dataclass, field
@@ -490,10 +489,13 @@ def setup_jax(jc: JaxConf, launcher: Optional[str] = None) -> None:
     if jc.preallocate is not None or multi:
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE",
                               "true" if jc.preallocate else "false")
-    if jc.platforms and "jax" not in sys.modules:
-        os.environ.setdefault("JAX_PLATFORMS", jc.platforms)
     import jax
 
+    if jc.platforms and not jax.config.jax_platforms:  # JAX_PLATFORMS in the env wins
+        try:
+            jax.config.update("jax_platforms", jc.platforms)
+        except Exception:  # backends already initialised: keep them
+            pass
     if jc.cache_dir and not jax.config.jax_compilation_cache_dir:
         path = os.path.expanduser(jc.cache_dir)
         os.makedirs(path, exist_ok=True)
@@ -548,6 +550,8 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "tol": float(e.tol), "signature": sig, "reach_config": repr(rcfg),
         "elapsed_s": elapsed, "jax_version": jax.__version__, "backend": jax.default_backend(),
         "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "xla_preallocate": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE"),
+        "compilation_cache": jax.config.jax_compilation_cache_dir,
     }
     arrays["keys"] = np.asarray(keys)
     save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))

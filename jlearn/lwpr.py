@@ -15,6 +15,16 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 
 All functions handle ONE model; batch with ``jax.vmap`` over states.
+
+Choices where the doc leaves room or the reference is inconsistent:
+- pruning removes the RF with the larger trace(D) (the doc's rule; the C
+  library's code removes the other one);
+- step 3f also ages a projection added in step 3e (as the C library does);
+- the bisquare kernel is (1 - q/4)^2 for q < 4 (the C library; the doc's
+  table says q < 2, which makes w discontinuous);
+- the forgetting factors are stored as omega = 1 - lambda (see `_forget`),
+  algebraically identical and accurate in float32;
+- a sample with a non-finite entry is skipped as a whole (all outputs).
 """
 
 from __future__ import annotations
@@ -932,13 +942,13 @@ def _jacobian_sub(cfg, rf, xn, cutoff):
     sw = jnp.sum(wm)
     any_ = sw > 0
     sw_safe = jnp.where(any_, sw, 1.0)
-    y = jnp.where(any_, jnp.sum(wm * yloc) / sw_safe, 0.0)
+    y = jnp.where(any_, jnp.sum(jnp.where(mask, w * yloc, 0.0)) / sw_safe, 0.0)
     q = _quad(cfg, rf.D, dx)
     dwdq, _ = _kernel_derivs(cfg, _kernel(cfg, q))
     Ddx = rf.D * dx if cfg.diag_only else _matvec(rf.D, dx)
     dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
     slope = _slope(cfg, rf, emask)
-    num = jnp.sum(yloc[:, None] * dwdx + wm[:, None] * jnp.where(mask[:, None], slope, 0.0),
+    num = jnp.sum(jnp.where(mask, yloc, 0.0)[:, None] * dwdx + wm[:, None] * jnp.where(mask[:, None], slope, 0.0),
                   axis=0)
     dy = jnp.where(any_, (num - y * jnp.sum(dwdx, axis=0)) / sw_safe, 0.0)
     return y, dy

@@ -162,6 +162,32 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
     return {"tp": tp_rows, "last": last_rows, "tests": test_rows}
 
 
+def verdicts(test_rows: List[dict], alpha: float = 0.01) -> List[str]:
+    """One line per comparison: does integrated need fewer movements than naive (p < alpha)?"""
+    lines = []
+    for r in test_rows:
+        better = r["diff"] > 0
+        sig = {k: (not np.isnan(r[k])) and r[k] < alpha for k in ("welch_p", "paired_p",
+                                                                   "wilcoxon_p")}
+        if better and sig["welch_p"]:
+            what = "integrated needs fewer movements, significant (Welch)"
+        elif not better and sig["welch_p"]:
+            what = "integrated needs MORE movements, significant (Welch)"
+        else:
+            what = "no significant difference (Welch)"
+        chapter = " The chapter: integrated better, p < 0.01." if r.get("chapter_p") else ""
+        verdict = ""
+        if r.get("chapter_p"):
+            verdict = " Reproduced." if better and sig["welch_p"] else " Not reproduced."
+        lines.append(
+            f"- noise {r['noise']} ({r['sigma']:g}), {r['naive']} vs {r['integrated']}: "
+            f"{r['mean_naive']:.2f} vs {r['mean_integrated']:.2f} movements per target; "
+            f"{what}; Welch p = {_fmt(r['welch_p'], 'welch_p')}, paired t p = "
+            f"{_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = {_fmt(r['wilcoxon_p'], 'wilcoxon_p')}"
+            f" ({r['n_pairs']} paired runs).{chapter}{verdict}")
+    return lines or ["- (no naive and integrated cells to compare)"]
+
+
 # --------------------------------------------------------------------------- writers
 
 
@@ -294,6 +320,7 @@ def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 1
         "",
         to_markdown(tabs["tests"]),
     ]
+    md += ["## The chapter's claim, tested", ""] + verdicts(tabs["tests"]) + [""]
     if figs:
         md += ["## Figures", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
                                     for p in figs] + [""]

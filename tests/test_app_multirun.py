@@ -99,6 +99,12 @@ def test_joblib_two_job_multirun(basic, cache, tmp_path):
     run_cli(d, cache, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "report.enabled=false")
     res = check_jobs(d)
     ref = results(basic[0])
+    # worker processes do not preallocate accelerator memory (the basic launcher's job keeps
+    # the environment's setting); both use the session's compilation cache
+    assert {m["xla_preallocate"] for _, m, _ in res.values()} == {"false"}
+    assert {m["xla_preallocate"] for _, m, _ in ref.values()} == {
+        os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE")}
+    assert {m["compilation_cache"] for _, m, _ in res.values()} == {cache}
     # same config and keys, same (cached) program: the basic launcher's numbers
     for label in res:
         np.testing.assert_array_equal(res[label][0]["keys"], ref[label][0]["keys"])

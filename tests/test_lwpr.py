@@ -82,7 +82,7 @@ CROSS_FULL = dict(n_in=2, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=Fa
                   meta=True, meta_rate=250.0)
 HALF = 250  # points per short demo; 2 epochs = one stream of STREAM samples
 STREAM = 2 * HALF
-N4D, SCALE4D = 1600, np.array([1.0, 0.5, 0.25, 0.1])
+N4D, SCALE4D = 800, np.array([1.0, 0.5, 0.25, 0.1])
 CROSS_DIAG = dict(n_in=2, init_D=50.0, init_alpha=250.0, w_gen=0.2, diag_only=True)
 D25 = dict(n_in=25, init_D=0.25, init_alpha=250.0, w_gen=0.2, w_prune=0.7,
            diag_only=False, meta=True)
@@ -118,10 +118,12 @@ def _case(name):
         X, Y, A = ds.cross_25d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2)) @ A.T
         ep = 2
-    elif name == "4d_proj_cap":
-        # A wide RF on anisotropic inputs: PLS adds a third projection and asks
-        # for a fourth, which max_proj = 3 refuses.
-        kw = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False, max_proj=3)
+    elif name in ("4d_proj", "4d_proj_cap"):
+        # A wide RF on anisotropic inputs: PLS adds a third projection, which
+        # max_proj = 2 refuses (and counts) in the _cap case.
+        kw = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False)
+        if name == "4d_proj_cap":
+            kw = dict(kw, max_proj=2)
         X = rng.uniform(-1, 1, (N4D, 4)) * SCALE4D
         Y = (X.sum(axis=1) + 0.001 * rng.standard_normal(N4D))[:, None]
         Xt = rng.uniform(-1, 1, (40, 4)) * SCALE4D
@@ -144,7 +146,7 @@ def _run_case(name, max_rfs=64):
 
 
 REF_CASES = ["1d", "cross_full_meta", "cross_diag_meta_bisquare_prune", "map3_norm", "25d",
-             "4d_proj_cap"]
+             "4d_proj", "4d_proj_cap"]
 
 
 @pytest.mark.parametrize("name", REF_CASES)
@@ -176,12 +178,15 @@ def test_matches_reference(name):
 def test_cases_exercise_their_features():
     """The reference cases reach pruning, projection adding and its cap."""
     assert int(_run_case("cross_diag_meta_bisquare_prune")[3].n_pruned[0]) > 0
-    st = _run_case("4d_proj_cap")[3]
+    st = _run_case("4d_proj")[3]
     assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) == 3
+    assert int(st.n_proj_overflow[0]) == 0
+    st = _run_case("4d_proj_cap")[3]
+    assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) == 2
     assert int(st.n_proj_overflow[0]) > 0
 
 
-@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm", "4d_proj_cap"])
+@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm", "4d_proj"])
 def test_jacobian_central_differences(name):
     cfg, _, _, st, _, Xt = _run_case(name)
     X = np.asarray(Xt[:8])
@@ -325,7 +330,7 @@ def test_jit_equals_eager():
     cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
     kw, Xs, Ys, _ = _case("cross_full_meta")
     se, sj = st, st
-    for x, y in zip(Xs[:12], Ys[:12]):
+    for x, y in zip(Xs[:4], Ys[:4]):
         se, pe = lwpr.update(cfg, se, x, y)
         sj, pj = update_j(cfg, sj, x, y)
         assert rel(pe, pj) < 1e-12

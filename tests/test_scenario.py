@@ -53,7 +53,7 @@ def _ref_operator(ct, demo_done, ready, thr, n_corr, released=False):
             if mode == A and abs(c) > thr:
                 mode, spent, count = C, 1, count + 1
             elif mode == C:
-                if spent >= n_corr and abs(c) <= thr and r:
+                if spent >= n_corr and abs(c) <= thr:
                     mode = A
                 else:
                     spent += 1
@@ -66,10 +66,11 @@ def test_operator_hand_checked_sequence():
     thr_out = 0.2  # > 0.6 * 0.25 = 0.15
     ct = [0, 0, 0, 0, 0, thr_out, 0, 0, 0, 0, thr_out, thr_out, thr_out, thr_out, 0, 0]
     demo = [0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
-    ready = [1, 1, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    ready = [1, 1, 0, 1, 1, 1, 1, 1, 0, 1, 1, 1, 1, 1, 1, 1]
     modes, counts = _run_operator(cfg, ct, demo, ready)
     # frame 2: demo over but not ready -> manual; 3: released; 5: out -> correction
-    # for 3 frames (5, 6, 7), back at 8; 10: out again, 3 frames, then still out at
+    # for 3 frames (5, 6, 7), back at 8 (readiness gates only the release); 10: out
+    # again, 3 frames, then still out at
     # 13 -> the correction goes on; in lane at 14 -> autonomous.
     assert modes == [M, M, M, A, A, C, C, C, A, A, C, C, C, C, A, A]
     assert counts[-1] == 2 and counts[5] == 1 and counts[4] == 0
@@ -147,6 +148,7 @@ def test_phase_metrics_hand_computed():
     assert row["interventions_per_lap"] == pytest.approx(0.8)
     assert row["autonomy_pct"] == pytest.approx(100 * (1 - 6.0 / 3.0))
     assert row["clean_laps"] == 0  # [1, 2) has the correction
+    assert row["corr_pct"] == pytest.approx(100 * 2 / 6)
     # autonomous frames after release: 4, 5, 8, 9 -> |ct| / 0.5 = 0.1, 0.2, 0, 0.1
     assert row["ct_mean_lw"] == pytest.approx(0.1)
     assert row["ct_rms_lw"] == pytest.approx(math.sqrt((0.01 + 0.04 + 0.01) / 4))

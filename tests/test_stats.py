@@ -115,5 +115,6 @@ def test_summarize():
     assert s["mean_last"] == pytest.approx(2.5)
     assert s["reached_all"] == pytest.approx(7 / 8) and s["reached_last"] == 1.0
     assert s["rfs_final"] == pytest.approx(7.5)
-    np.testing.assert_allclose(s["quartiles_last"], np.percentile([3, 4, 1, 2], [0, 25, 50, 75, 100]))
+    want = np.percentile([3, 4, 1, 2], [0, 25, 50, 75, 100])
+    np.testing.assert_allclose(s["quartiles_last"], want)
     assert s["ci_last"][0] <= 2.5 <= s["ci_last"][1]

@@ -5,7 +5,8 @@ teacher drives (*manual*) until the demonstration is over and the system
 reports it is ready, then lets go (*autonomous*). Whenever the car leaves
 its lane (|cross-track| over a fraction of the half lane width) the
 operator takes over (*correction*, one intervention) and hands back after
-a fixed correction interval. Mode switches never stop the car.
+a fixed correction interval (once the car is back in its lane). Mode
+switches never stop the car.
 
 One call of `step` is one frame: it sees the frame's observation and
 returns the mode that commands this frame. Kernels for one car; callers
@@ -95,7 +96,8 @@ def step(cfg: OperatorConfig, st: OperatorState, *, cross_track, half_lane, dt: 
     - autonomous: |cross_track| > takeover_frac * half_lane -> correction,
       one more intervention.
     - correction: after correction_s, hand back once the car is in its lane
-      again and the system is ready (else the correction goes on).
+      again (else the correction goes on). Readiness gates only the first
+      release: a hand-back is the operator's decision (drive-design.md).
     """
     n_corr = correction_frames(cfg, dt)
     out = jnp.abs(cross_track) > cfg.takeover_frac * half_lane
@@ -108,7 +110,7 @@ def step(cfg: OperatorConfig, st: OperatorState, *, cross_track, half_lane, dt: 
     in_auto = released & ((st.mode == AUTONOMOUS) | release_now)
     takeover = in_auto & out
     in_corr = released & (st.mode == CORRECTION) & ~release_now
-    hand_back = in_corr & (st.left <= 0) & ~out & is_ready
+    hand_back = in_corr & (st.left <= 0) & ~out
 
     mode = jnp.where(
         ~released, MANUAL,

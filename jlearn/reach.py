@@ -599,20 +599,21 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
     return jax.vmap(jax.vmap(functools.partial(_result, cfg)))(s)
 
 
-def place(keys, sigmas, shard="auto"):
+def place(keys, sigmas, shard="auto", devices=None):
     """(keys, sigmas, R) ready for the batched program.
 
     With several local devices and shard enabled: keys padded (repeating the
     last key) to a multiple of the device count and sharded over a 1-D mesh
     ("runs"), sigmas replicated. Otherwise the arrays as given (default
-    device). R is the number of runs before padding.
+    device). R is the number of runs before padding. devices: the devices
+    to shard over (default: all local devices).
     """
     if shard not in ("auto", True, False):
         raise ValueError(f"shard={shard!r}: expected 'auto', True or False")
     sigmas = jnp.asarray(sigmas, _float()).reshape(-1)
     keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
     R = keys.shape[0]
-    devs = jax.local_devices()
+    devs = list(devices) if devices is not None else jax.local_devices()
     if shard and len(devs) > 1:
         pad = (-R) % len(devs)
         if pad:
@@ -624,7 +625,7 @@ def place(keys, sigmas, shard="auto"):
 
 
 def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
-              shard="auto") -> ReachResult:
+              shard="auto", devices=None) -> ReachResult:
     """Runs for every (sigma, key): ReachResult with leading axes (S, R), on the host.
 
     One compiled program per (cfg, S, R); sigma is traced, so new noise
@@ -635,7 +636,9 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
     sharded, sigmas replicated, and the results gathered and stripped.
     """
     _check_sigma(sigmas)
-    keys, sigmas, R = place(keys, sigmas, shard)
+    keys, sigmas, R = place(keys, sigmas, shard, devices)
+    if devices is not None and len(devices) == 1:
+        keys, sigmas = jax.device_put(keys, devices[0]), jax.device_put(sigmas, devices[0])
     _PROGRESS[:] = [progress, -1]
     try:
         out = _batch(cfg, progress is not None, keys, sigmas)

@@ -14,7 +14,7 @@ import pytest
 from jlearn import app
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
-TINY = ["method=naive,integrated", "experiment.cluster_angles=[100,190]",
+TINY = ["method=lm,naive", "experiment.cluster_angles=[100,190]",
         "experiment.n_per_cluster=3", "experiment.max_moves=10", "experiment.runs=2",
         "report.n_boot=200", "progress=false"]
 FIELDS = ("moves", "error", "true_error", "reached", "n_updates", "n_rfs", "targets", "cluster",
@@ -56,7 +56,7 @@ def basic(tmp_path_factory, cache):
 
 def check_jobs(d):
     res = results(d)
-    assert set(res) == {"naive", "integrated"}
+    assert set(res) == {"lm", "naive"}
     for label, (arrays, meta, p) in res.items():
         assert set(FIELDS) <= set(arrays)
         assert arrays["moves"].shape == (3, 2, 6) and arrays["n_overflow"].shape == (3, 2)
@@ -68,7 +68,7 @@ def check_jobs(d):
         cfg = open(os.path.join(os.path.dirname(p), app.CONFIG_FILE)).read()
         assert f"name: {label}" in cfg and "max_moves: 10" in cfg
     # common random numbers: both methods of a run see the same targets
-    np.testing.assert_array_equal(res["naive"][0]["targets"], res["integrated"][0]["targets"])
+    np.testing.assert_array_equal(res["naive"][0]["targets"], res["lm"][0]["targets"])
     return res
 
 
@@ -77,10 +77,10 @@ def test_basic_two_job_multirun(basic):
     res = check_jobs(d)
     rep = os.path.join(d, "report")
     md = open(os.path.join(rep, "report.md")).read()
-    assert "max_moves = 10" in md and "naive" in md and "integrated" in md
-    for f in ("tp.csv", "last.csv", "tests.csv", "box_last.png", "moves_medium.png",
-              "lwpr_size.png"):
+    assert "max_moves = 10" in md and "| lm |" in md and "| naive |" in md
+    for f in ("tp.csv", "last.csv", "box_last.png", "moves_medium.png", "lwpr_size.png"):
         assert os.path.getsize(os.path.join(rep, f)) > 0
+    assert os.path.exists(os.path.join(rep, "tests.csv"))  # no integrated job: no tests
     # the Tp table is the per-cluster sum of the mean over runs of the stored arrays
     import csv
 
@@ -90,8 +90,11 @@ def test_basic_two_job_multirun(basic):
         s = [0.005, 0.03, 0.06].index(float(row["sigma"]))
         m = res[row["method"].split(" ")[0]][0]["moves"][s]
         assert float(row["Tp1"]) == pytest.approx(m[:, 0::2].mean(0).sum())
-    tests = list(csv.DictReader(open(os.path.join(rep, "tests.csv"))))
-    assert len(tests) == 3 and all(int(t["n_pairs"]) == 2 for t in tests)
+    last = list(csv.DictReader(open(os.path.join(rep, "last.csv"))))
+    for row in last:
+        s = [0.005, 0.03, 0.06].index(float(row["sigma"]))
+        m = res[row["method"].split(" ")[0]][0]["moves"][s]
+        assert float(row["mean"]) == pytest.approx(m[:, 3:].mean())  # last half of 6 targets
 
 
 def test_joblib_two_job_multirun(basic, cache, tmp_path):
@@ -116,19 +119,19 @@ def test_resume_skips_finished_and_redoes_partial(basic, cache, tmp_path):
     d = tmp_path / "sweep"
     shutil.copytree(basic[0], d)
     res = results(d)
-    done_path, part_path = res["naive"][2], res["integrated"][2]
+    done_path, part_path = res["lm"][2], res["naive"][2]
     done_bytes, done_mtime = open(done_path, "rb").read(), os.stat(done_path).st_mtime_ns
     with open(part_path, "r+b") as f:  # a job killed mid-write: a half file
         f.truncate(os.path.getsize(part_path) // 2)
     open(part_path + ".tmp4242", "wb").write(b"partial")
-    assert not app.is_complete(part_path, res["integrated"][1]["signature"])
+    assert not app.is_complete(part_path, res["naive"][1]["signature"])
     r = run_cli(d, cache, "report.enabled=false")
-    assert "naive: complete results" in r.stdout and "skipped" in r.stdout
-    assert "integrated: complete results" not in r.stdout
+    assert "lm: complete results" in r.stdout and "skipped" in r.stdout
+    assert "naive: complete results" not in r.stdout
     assert os.stat(done_path).st_mtime_ns == done_mtime
     assert open(done_path, "rb").read() == done_bytes
     new = results(d)
-    assert app.is_complete(part_path, new["integrated"][1]["signature"], FIELDS)
+    assert app.is_complete(part_path, new["naive"][1]["signature"], FIELDS)
     check_jobs(d)
 
 

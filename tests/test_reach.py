@@ -141,19 +141,28 @@ def test_same_key_same_result(cfg_lm, lm_result):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_jit_equals_eager():
-    """Movements of the integrated method (ascent, LWPR update, model Jacobian, LM) jitted and op by op."""
-    cfg = reach.ReachConfig(method="integrated", n_per_cluster=1, max_moves=5, max_rfs=8, n_init=6)
+def _jit_vs_eager(cfg, n_steps):
     s = jax.jit(reach._init, static_argnums=0)(cfg, jax.random.PRNGKey(11), 0.03)
     step = jax.jit(reach._step, static_argnums=0)
     sj = se = s
-    for _ in range(3):
+    for _ in range(n_steps):
         sj = step(cfg, sj)
         with jax.disable_jit():
             se = reach._step(cfg, se)
-    assert int(sj.m) == 3 and int(sj.phase) != int(s.phase) or int(sj.t) > 0
+    assert int(sj.m) == n_steps
     for a, b in zip(jax.tree.leaves(sj), jax.tree.leaves(se)):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-9, atol=1e-12)
+
+
+def test_jit_equals_eager_lm():
+    """Movements (probes, trial, MJX kinematics) jitted and op by op."""
+    _jit_vs_eager(reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=5), 4)
+
+
+@pytest.mark.slow
+def test_jit_equals_eager_integrated():
+    """Ascent, LWPR update, model Jacobian and LM, jitted and op by op."""
+    _jit_vs_eager(reach.ReachConfig(method="integrated", n_per_cluster=1, max_moves=5, max_rfs=8, n_init=6), 3)
 
 
 def test_targets_follow_the_protocol():

@@ -331,3 +331,19 @@ def test_vmapped_frames_equal_separate_frames(small_run):
     for i, n in enumerate(names):
         for k in rb:
             _close(rb[k][i], small_run["phases"][n][k][0, 0], f"{n}: {k}")
+
+
+@pytest.mark.slow
+def test_seed_batch_equals_single_run():
+    """run_scenario with 2 seeds (vmapped) gives seed 0 the frames of a 1-seed run."""
+    cfg = DriveConfig.fast(layout="small", pca_dim=8, max_proj=4, pca_laps=0.5,
+                           phases=(Phase("cw", laps=0.5, demo_corners=1),
+                                   Phase("ccw", laps=0.3, direction="ccw")))
+    with jax.enable_x64(False):
+        one = scenario.run_scenario(cfg, key=jax.random.PRNGKey(4), seeds=1)
+        two = scenario.run_scenario(cfg, key=jax.random.PRNGKey(4), seeds=2)
+    n = 60  # early frames: later ones may part by float rounding amplified by the loop
+    for ph in ("cw", "ccw"):
+        for k in ("x", "y", "u_teacher", "u_pred", "mode"):
+            _close(two["phases"][ph][k][0, :n], one["phases"][ph][k][0, :n], f"{ph}: {k}")
+    assert not np.allclose(two["phases"]["cw"]["x"][0], two["phases"]["cw"]["x"][1])

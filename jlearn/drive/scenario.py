@@ -559,7 +559,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
     log(f"PCA from {G.shape[0]} teacher frames: norm_in {info['norm_in']:.4g}, "
         f"d2_med {info['d2_med']:.4g}, init_D {info['init_D']:.4g} ({info['t_pca_s']:.0f} s)")
     batched = seeds > 1
-    keys = jax.random.split(k_run, seeds)
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_run, i))(jnp.arange(seeds))  # seed i: same key at any batch size
     ls = lwpr.init(lcfg)
     if batched:
         ls = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (seeds,) + a.shape), ls)

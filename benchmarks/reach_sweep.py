@@ -1,0 +1,184 @@
+"""Wall time of the reaching sweep (jlearn.reach.run_batch), compile and run apart.
+
+Modes (combinable):
+  default         the chapter's 10-run sweep: lm, naive, integrated (hybrid) and
+                  integrated jacobian=model x 3 noise levels x 10 runs x 200
+                  targets, end to end including compile, plus sanity figures
+                  (movements over the last 100 targets, fraction reached, Tp).
+  --runs 10,100   wall time for that many runs per cell (cell = method x sigma).
+  --devices 1,2,4 the --runs sizes (default 1000,10000) sharded over the first
+                  N local devices (multi-GPU scaling, issue 6).
+
+Writes a Markdown table to results/bench/reach_sweep_<platform>.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jlearn import reach
+
+VARIANTS = {
+    "lm": dict(method="lm"),
+    "naive": dict(method="naive"),
+    "integrated": dict(method="integrated", jacobian="hybrid"),
+    "integrated-model": dict(method="integrated", jacobian="model"),
+}
+SIGMAS = (0.005, 0.03, 0.06)
+
+
+def machine() -> list[str]:
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    d = jax.devices()
+    return [
+        f"- command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",
+        f"- platform: {jax.default_backend()} ({len(d)} x {d[0].device_kind}); "
+        f"CPU: {cpu}, {os.cpu_count()} cores; jax {jax.__version__}, Python {platform.python_version()}",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- load average at start: {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "",
+    ]
+
+
+def timed_batch(cfg, keys, sigmas, devices=None):
+    """(compile_s, run_s, result): AOT-compile the batched program, then run it."""
+    shard = devices is None or len(devices) > 1
+    k, s, R = reach.place(keys, sigmas, shard=shard, devices=devices)
+    if devices is not None and len(devices) == 1:
+        k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])
+    t0 = time.perf_counter()
+    compiled = reach._batch.lower(cfg, False, k, s).compile()
+    t1 = time.perf_counter()
+    out = jax.device_get(compiled(k, s))
+    t2 = time.perf_counter()
+    res = reach.ReachResult(*(np.asarray(v)[:, :R] for v in out))
+    return t1 - t0, t2 - t1, res
+
+
+def sanity(name, res, lines):
+    from scipy import stats
+
+    m = res.moves
+    for i, sg in enumerate(SIGMAS):
+        last = m[i, :, 100:].mean(1)  # per run
+        ci = stats.t.ppf(0.975, len(last) - 1) * last.std(ddof=1) / np.sqrt(len(last)) if len(last) > 1 else np.nan
+        C = int(res.cluster.max()) + 1
+        tp = m[i].reshape(m.shape[1], -1, C).sum(1).mean(0)
+        lines.append(f"| {name} | {sg} | {last.mean():.2f} +- {ci:.2f} | {res.reached[i].mean():.3f} | "
+                     f"{'/'.join(f'{v:.0f}' for v in tp)} | {int(res.n_rfs[i, :, -1].max())} | "
+                     f"{int(res.n_overflow[i].max())} |")
+
+
+def welch_paired(res_a, res_b, lines):
+    from scipy import stats
+
+    for i, sg in enumerate(SIGMAS):
+        a, b = res_a.moves[i, :, 100:], res_b.moves[i, :, 100:]
+        w = stats.ttest_ind(a.ravel(), b.ravel(), equal_var=False)
+        p = stats.ttest_rel(a.mean(1), b.mean(1))
+        lines.append(f"| {sg} | {a.mean():.2f} | {b.mean():.2f} | {w.pvalue:.2g} | {p.pvalue:.2g} |")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--no-sweep", action="store_true", help="skip the 10-run chapter sweep")
+    ap.add_argument("--sweep-runs", type=int, default=10)
+    ap.add_argument("--runs", default="", help="comma list of runs per cell to time, e.g. 10,100,1000,10000")
+    ap.add_argument("--devices", default="", help="comma list of device counts for the scaling table")
+    ap.add_argument("--methods", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--n-per-cluster", type=int, default=50)
+    ap.add_argument("--max-rfs", type=int, default=None)
+    ap.add_argument("--out", default=None, help="output .md (default results/bench/reach_sweep_<platform>.md)")
+    args = ap.parse_args(argv)
+
+    methods = [m for m in args.methods.split(",") if m]
+    extra = dict(n_per_cluster=args.n_per_cluster)
+    if args.max_rfs:
+        extra["max_rfs"] = args.max_rfs
+    cfgs = {m: reach.ReachConfig(**VARIANTS[m], **extra) for m in methods}
+    sig = jnp.asarray(SIGMAS)
+    lines = ["# Reaching sweep: wall time", ""] + [x for x in machine() if x] + [""]
+
+    if not args.no_sweep:
+        R = args.sweep_runs
+        keys = jax.random.split(jax.random.PRNGKey(0), R)
+        lines += [f"## The chapter's sweep: {len(methods)} variants x {len(SIGMAS)} noise levels x {R} runs x "
+                  f"{next(iter(cfgs.values())).n_targets} targets", "",
+                  "| variant | compile (s) | run (s) | total (s) |", "|---|---|---|---|"]
+        results, tc, tr = {}, 0.0, 0.0
+        t_all = time.perf_counter()
+        for m, cfg in cfgs.items():
+            c, r, res = timed_batch(cfg, keys, sig)
+            results[m] = res
+            tc, tr = tc + c, tr + r
+            lines.append(f"| {m} | {c:.1f} | {r:.1f} | {c + r:.1f} |")
+            print(lines[-1], flush=True)
+        t_all = time.perf_counter() - t_all
+        lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) |", "",
+                  "Sanity figures (mean over runs; CI over runs of the per-run mean; Tp = movements "
+                  "per cluster, the chapter's totals; max_moves = "
+                  f"{next(iter(cfgs.values())).max_moves}):", "",
+                  "| variant | sigma | moves/target, last 100 (95% CI) | reached | Tp per cluster | RFs (max) | overflow (max) |",
+                  "|---|---|---|---|---|---|---|"]
+        for m, res in results.items():
+            sanity(m, res, lines)
+        if "naive" in results and "integrated" in results:
+            lines += ["", "naive vs integrated on the last 100 targets:", "",
+                      "| sigma | naive | integrated | Welch p | paired p (run means) |", "|---|---|---|---|---|"]
+            welch_paired(results["naive"], results["integrated"], lines)
+        lines.append("")
+        print("\n".join(lines[-30:]), flush=True)
+
+    if args.runs and not args.devices:
+        lines += ["## Runs per cell (3 noise levels per call)", "",
+                  "| variant | runs per cell | compile (s) | run (s) | run per run-cell (ms) |", "|---|---|---|---|---|"]
+        for R in [int(x) for x in args.runs.split(",")]:
+            keys = jax.random.split(jax.random.PRNGKey(1), R)
+            for m, cfg in cfgs.items():
+                c, r, _ = timed_batch(cfg, keys, sig)
+                lines.append(f"| {m} | {R} | {c:.1f} | {r:.2f} | {1e3 * r / (R * len(SIGMAS)):.2f} |")
+                print(lines[-1], flush=True)
+        lines.append("")
+
+    if args.devices:
+        sizes = [int(x) for x in (args.runs or "1000,10000").split(",")]
+        devs = jax.local_devices()
+        lines += ["## Multi-device scaling (run axis sharded)", "",
+                  "| variant | runs per cell | devices | compile (s) | run (s) | speed-up vs 1 |", "|---|---|---|---|---|---|"]
+        for R in sizes:
+            keys = jax.random.split(jax.random.PRNGKey(1), R)
+            for m, cfg in cfgs.items():
+                base = None
+                for nd in [int(x) for x in args.devices.split(",")]:
+                    if nd > len(devs):
+                        lines.append(f"| {m} | {R} | {nd} | - | - | only {len(devs)} devices |")
+                        continue
+                    c, r, _ = timed_batch(cfg, keys, sig, devices=devs[:nd])
+                    base = r if nd == 1 else base
+                    sp = f"{base / r:.2f}" if base else "-"
+                    lines.append(f"| {m} | {R} | {nd} | {c:.1f} | {r:.2f} | {sp} |")
+                    print(lines[-1], flush=True)
+        lines.append("")
+
+    out = args.out or os.path.join("results", "bench", f"reach_sweep_{jax.default_backend()}.md")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -126,6 +126,7 @@ def main():
                 dt = best_time(lambda s: fit(cfg, s, Xs, Ys), start)
                 rows.append((name, label, 1, T, "/".join(map(str, nrf)), dt, T / dt, 1e6 * dt / T))
                 print(rows[-1], flush=True)
+                write(args, plat, head, rows)
 
     if args.batches:
         for name in args.tasks.split(","):
@@ -148,8 +149,14 @@ def main():
                 rows.append((name, "b: vmap, trained start", B, args.steps, nrf_s, dt,
                              B * args.steps / dt, 1e6 * dt / args.steps))
                 print(rows[-1], flush=True)
+                write(args, plat, head, rows)
                 del X, Y, sb, out
 
+    print(write(args, plat, head, rows, final=True))
+
+
+def write(args, plat, head, rows, final=False):
+    """Write the table so far (after every row, so a cut-off run keeps its rows)."""
     table = [
         "| task | part | models B | updates per model | RFs per output (end) | time (s) "
         "| aggregate updates/s | time per update step (us) |",
@@ -158,17 +165,14 @@ def main():
     for (name, part, B, T, nrf, dt, ups, us) in rows:
         table.append(f"| {name} | {part} | {B} | {T} | {nrf} | {dt:.3f} | {ups:,.0f} | {us:.1f} |")
     text = "\n".join(head + table) + "\n"
-    print(text)
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"lwpr_throughput_{plat}.md")
-    mode = "a" if args.append and os.path.exists(path) else "w"
-    with open(path, mode) as f:
-        if mode == "w":
-            f.write("# LWPR update throughput (benchmarks/lwpr_throughput.py)\n\n")
-        else:
-            f.write("\n")
-        f.write(text)
-    print(f"wrote {path}")
+    if not hasattr(write, "prefix"):
+        old = open(path).read() if (args.append and os.path.exists(path)) else ""
+        write.prefix = (old + "\n") if old else "# LWPR update throughput (benchmarks/lwpr_throughput.py)\n\n"
+    with open(path, "w") as f:
+        f.write(write.prefix + text)
+    return (text + f"\nwrote {path}") if final else path
 
 
 if __name__ == "__main__":

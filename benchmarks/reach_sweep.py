@@ -32,7 +32,12 @@ VARIANTS = {
     "naive": dict(method="naive"),
     "integrated": dict(method="integrated", jacobian="hybrid"),
     "integrated-model": dict(method="integrated", jacobian="model"),
+    # not in the default sweep (pass --methods): variants for comparison
+    "integrated-lamreset": dict(method="integrated", jacobian="hybrid", fd_lam_reset=True),
+    "integrated-true": dict(method="integrated", jacobian="true"),
+    "integrated-broyden": dict(method="integrated", jacobian="broyden"),
 }
+DEFAULT = ("lm", "naive", "integrated", "integrated-model")
 SIGMAS = (0.005, 0.03, 0.06)
 
 
@@ -53,17 +58,23 @@ def machine() -> list[str]:
     ]
 
 
+CPU_TIMES = []  # (compile, run) process CPU seconds of each timed_batch call
+
+
 def timed_batch(cfg, keys, sigmas, devices=None):
-    """(compile_s, run_s, result): AOT-compile the batched program, then run it."""
+    """(compile_s, run_s, result): AOT-compile the batched program, then run it (wall
+    seconds; process CPU seconds are appended to CPU_TIMES, a load-independent check
+    on a shared machine)."""
     shard = devices is None or len(devices) > 1
     k, s, R = reach.place(keys, sigmas, shard=shard, devices=devices)
     if devices is not None and len(devices) == 1:
         k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])
-    t0 = time.perf_counter()
+    t0, p0 = time.perf_counter(), time.process_time()
     compiled = reach._batch.lower(cfg, False, k, s).compile()
-    t1 = time.perf_counter()
+    t1, p1 = time.perf_counter(), time.process_time()
     out = jax.device_get(compiled(k, s))
-    t2 = time.perf_counter()
+    t2, p2 = time.perf_counter(), time.process_time()
+    CPU_TIMES.append((p1 - p0, p2 - p1))
     res = reach.ReachResult(*(np.asarray(v)[:, :R] for v in out))
     return t1 - t0, t2 - t1, res
 
@@ -98,7 +109,7 @@ def main(argv=None):
     ap.add_argument("--sweep-runs", type=int, default=10)
     ap.add_argument("--runs", default="", help="comma list of runs per cell to time, e.g. 10,100,1000,10000")
     ap.add_argument("--devices", default="", help="comma list of device counts for the scaling table")
-    ap.add_argument("--methods", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--methods", default=",".join(DEFAULT), help=f"comma list of {list(VARIANTS)}")
     ap.add_argument("--n-per-cluster", type=int, default=50)
     ap.add_argument("--max-rfs", type=int, default=None)
     ap.add_argument("--out", default=None, help="output .md (default results/bench/reach_sweep_<platform>.md)")
@@ -117,17 +128,21 @@ def main(argv=None):
         keys = jax.random.split(jax.random.PRNGKey(0), R)
         lines += [f"## The chapter's sweep: {len(methods)} variants x {len(SIGMAS)} noise levels x {R} runs x "
                   f"{next(iter(cfgs.values())).n_targets} targets", "",
-                  "| variant | compile (s) | run (s) | total (s) |", "|---|---|---|---|"]
+                  "| variant | compile (s) | run (s) | total (s) | compile / run, process CPU (s) |",
+                  "|---|---|---|---|---|"]
         results, tc, tr = {}, 0.0, 0.0
         t_all = time.perf_counter()
         for m, cfg in cfgs.items():
             c, r, res = timed_batch(cfg, keys, sig)
             results[m] = res
             tc, tr = tc + c, tr + r
-            lines.append(f"| {m} | {c:.1f} | {r:.1f} | {c + r:.1f} |")
+            pc, pr = CPU_TIMES[-1]
+            lines.append(f"| {m} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
             print(lines[-1], flush=True)
         t_all = time.perf_counter() - t_all
-        lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) |", "",
+        pcs = np.sum(CPU_TIMES[-len(cfgs):], axis=0)
+        lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
+                  f"{pcs[0]:.1f} / {pcs[1]:.1f} |", "",
                   "Sanity figures (mean over runs; CI over runs of the per-run mean; Tp = movements "
                   "per cluster, the chapter's totals; max_moves = "
                   f"{next(iter(cfgs.values())).max_moves}):", "",

@@ -77,7 +77,7 @@ def test_basic_two_job_multirun(basic):
     res = check_jobs(d)
     rep = os.path.join(d, "report")
     md = open(os.path.join(rep, "report.md")).read()
-    assert "max_moves = 10" in md and "| lm |" in md and "| naive |" in md
+    assert "max_moves = 10" in md and "| lm [" in md and "| naive [" in md
     for f in ("tp.csv", "last.csv", "box_last.png", "moves_medium.png", "lwpr_size.png"):
         assert os.path.getsize(os.path.join(rep, f)) > 0
     assert os.path.exists(os.path.join(rep, "tests.csv"))  # no integrated job: no tests

@@ -17,10 +17,10 @@ import numpy as np  # noqa: E402
 
 from jlearn.drive.operator import AUTONOMOUS, CORRECTION, MANUAL  # noqa: E402
 
-STYLE = {
-    MANUAL: dict(color="tab:blue", ls="--", label="manual"),
-    AUTONOMOUS: dict(color="m", ls="-", label="autonomous"),
-    CORRECTION: dict(color="k", ls="--", label="correction"),
+STYLE = {  # manual and corrections drawn over the autonomous laps that pass there again
+    MANUAL: dict(color="tab:blue", ls="--", label="manual", zorder=3),
+    AUTONOMOUS: dict(color="m", ls="-", label="autonomous", zorder=2),
+    CORRECTION: dict(color="k", ls="--", label="correction", zorder=4),
 }
 
 

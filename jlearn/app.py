@@ -433,12 +433,35 @@ def load_npz(path: str):
     return arrays, meta
 
 
+# Modules that only read results: editing them does not invalidate finished jobs.
+_OUTSIDE = {"app.py", "report.py", "stats.py", "plots.py", "__main__.py"}
+
+
+def code_hash() -> str:
+    """sha256 of jlearn's experiment code (every other .py, and the MJCF models)."""
+    import hashlib
+
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for d, _, files in sorted(os.walk(root)):
+        for f in sorted(files):
+            if (f.endswith(".py") and f not in _OUTSIDE) or f.endswith(".xml"):
+                p = os.path.join(d, f)
+                h.update(os.path.relpath(p, root).encode())
+                with open(p, "rb") as fh:
+                    h.update(fh.read())
+    return h.hexdigest()[:16]
+
+
 def signature(cfg: DictConfig) -> Dict[str, Any]:
-    """The part of the config that determines a job's numbers."""
+    """What determines a job's numbers: its config and the experiment code."""
     c = OmegaConf.to_container(cfg, resolve=True)
     if c.get("experiment", {}).get("name") == "drive":
-        return {"experiment": c["experiment"]}
-    return {k: v for k, v in sorted(c.items()) if k not in NEUTRAL_KEYS and k != "sweep_name"}
+        sig = {"experiment": c["experiment"]}
+    else:
+        sig = {k: v for k, v in sorted(c.items()) if k not in NEUTRAL_KEYS and k != "sweep_name"}
+    sig["code"] = code_hash()
+    return sig
 
 
 def is_complete(path: str, sig: Dict[str, Any], fields=()) -> bool:

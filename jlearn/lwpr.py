@@ -413,6 +413,12 @@ def _matvec(A, v):
     return _rsum(A * v[:, None, :], axis=-1)
 
 
+def _diag(A):
+    """Diagonals (K, N) of (K, N, N) matrices, without a gather."""
+    eye = jnp.eye(A.shape[-1], dtype=bool)
+    return _rsum(jnp.where(eye, A, 0.0))
+
+
 def _quad(cfg, D, dx):
     """q = dx^T D dx per RF (doc, update step 2)."""
     if cfg.diag_only:
@@ -563,7 +569,7 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
             d2J2dM2 = 4.0 * g * (D + 2.0 * M * M)
         else:
             d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * (dx * dx)[:, None, :]
-            Dmm = jnp.diagonal(D, axis1=1, axis2=2)
+            Dmm = _diag(D)
             rowsq = _rsum(jnp.where(tri, M * M, 0.0))
             d2J2dM2 = 4.0 * g * (Dmm[:, None, :] + rowsq[:, :, None] + M * M)
         d2JdM2 = ex(wW) * d2J2dM2 + d2wdM2 * ex(dJ1dw) + dwdM * dwdM * ex(d2J1dw2)
@@ -779,7 +785,7 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
         return jnp.where(at_slot.reshape((K,) + (1,) * (a.ndim - 1)), v[None], a)
 
     rf3 = jax.tree_util.tree_map(put, rf2, fresh)
-    tr = rf2.D if cfg.diag_only else jnp.diagonal(rf2.D, axis1=1, axis2=2)
+    tr = rf2.D if cfg.diag_only else _diag(rf2.D)
     tr = _rsum(tr)
     prune = (~need) & (w2 > cfg.w_prune)
     # Remove the narrower of the two (larger trace(D)), as the doc chooses.

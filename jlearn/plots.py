@@ -76,7 +76,7 @@ def lwpr_size(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str) -> str
             ax.plot(np.arange(1, mean.size + 1), mean, label=name)
         ax.set_title(f"noise {noise}")
         ax.set_xlabel("Evaluation point ID")
-        ax.set_ylabel("Receptive fields")
+        ax.set_ylabel("Receptive fields (all outputs)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     return _save(fig, path)

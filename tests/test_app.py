@@ -195,3 +195,14 @@ def test_run_keys_do_not_depend_on_the_run_count():
     assert np.array_equal(np.asarray(k10)[4:7], np.asarray(k3))
     assert list(ids3) == [4, 5, 6]
     assert np.asarray(k10).shape == (10, 2)
+
+
+def test_signature_is_config_and_code(monkeypatch):
+    s = app.signature(_compose())
+    # settings that do not change the numbers do not change the signature
+    assert app.signature(_compose(["progress=false", "report.n_boot=500", "resume=false",
+                                   "jax.cache_dir=/elsewhere", "sweep_name=other"])) == s
+    assert app.signature(_compose(["experiment.tol=0.2"])) != s
+    assert app.signature(_compose(["method=naive"])) != s
+    monkeypatch.setattr(app, "code_hash", lambda: "edited")
+    assert app.signature(_compose()) != s

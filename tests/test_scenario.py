@@ -298,10 +298,11 @@ def _close(a, b, what):
 
 def test_jit_step_equals_eager_step(small_run):
     """Eager `frame` (op by op) reproduces the jitted scan's first frame of the
-    demonstration (manual, training) and of the evaluation (autonomous)."""
+    demonstration (manual: every stage runs, the LWPR update too). The autonomous
+    path is checked against the scan in the vmap test below."""
     per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
     with jax.enable_x64(False):
-        for name, n in (("demo", 1), ("alone", 1)):
+        for name, n in (("demo", 1),):
             ph = {p.name: p for p in SMALL.phases}[name]
             world = small_run["worlds"][name]
             c = small_run["starts"][name]
@@ -311,7 +312,6 @@ def test_jit_step_equals_eager_step(small_run):
                 for k in r:
                     _close(r[k], small_run["phases"][name][k][0, t], f"{name} frame {t}: {k}")
     assert bool(small_run["phases"]["demo"]["trained"][0, 0])
-    assert not bool(small_run["phases"]["alone"]["trained"][0, 0])
 
 
 def test_vmapped_frames_equal_separate_frames(small_run):

@@ -33,8 +33,10 @@ JACOBIANS = ("hybrid", "model", "broyden", "true")
 DAMPINGS = ("diag", "levenberg")
 
 # Phases of the per-target state machine (n = number of joints):
-# INIT (0): move to the initial guess q0; PROBE j (1..n): forward-difference
-# probe of joint j around the last accepted configuration; TRIAL (n+1).
+# PRE (-1): a movement of the initial training set (not counted); INIT (0):
+# move to the initial guess q0; PROBE j (1..n): forward-difference probe of
+# joint j around the last accepted configuration; TRIAL (n+1).
+_PRE = -1
 _INIT = 0
 
 
@@ -196,7 +198,10 @@ class _State(NamedTuple):
     """Loop carry of one run; one iteration = one movement."""
 
     t: jax.Array  # current target index (T when done)
-    phase: jax.Array  # INIT, PROBE j (1..n), TRIAL (n+1)
+    phase: jax.Array  # PRE (-1), INIT, PROBE j (1..n), TRIAL (n+1)
+    pre: jax.Array  # index of the next initial-set movement
+    q_init: jax.Array  # (n_init, n) initial training configurations
+    k_pre: jax.Array  # noise key of the initial set
     q0: jax.Array  # initial guess commanded in INIT
     lms: lm.LMState  # last accepted configuration, residual, damping
     J: jax.Array  # current estimate of dx/dq (2, n)
@@ -259,6 +264,9 @@ def _min_max_logw(lcfg, model, x):
     return jnp.min(jnp.max(lwpr.log_activations(lcfg, model, x, trusted_only=True), axis=-1))
 
 
+_UNROLL_ASCENT = True  # straight-line ascent: fewer tiny loops per movement
+
+
 def ascend(cfg: ReachConfig, model, x_d):
     """Initial-solution input x_t of the integrated method (eq. 6-7).
 
@@ -296,7 +304,7 @@ def ascend(cfg: ReachConfig, model, x_d):
         return x, lo, hi, found
 
     x, lo, hi, found = jax.lax.fori_loop(0, cfg.ascent_steps, step, (x_d, x_d, x_d, jnp.array(False)),
-                                         unroll=True)
+                                         unroll=_UNROLL_ASCENT)
     # The last step's landing point has not been tested yet.
     last_ok = ~found & (f(x) >= L)
     hi = jnp.where(last_ok, x, hi)
@@ -308,7 +316,7 @@ def ascend(cfg: ReachConfig, model, x_d):
         up = f(mid) >= L
         return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
 
-    lo, hi = jax.lax.fori_loop(0, cfg.bisect_steps, bisect, (lo, hi), unroll=True)
+    lo, hi = jax.lax.fori_loop(0, cfg.bisect_steps, bisect, (lo, hi), unroll=_UNROLL_ASCENT)
     return jnp.where(found, hi, x)
 
 
@@ -378,7 +386,8 @@ def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
 
 
 def _init(cfg: ReachConfig, key, sigma) -> _State:
-    """Initial training set (protocol step 1, not counted), targets, first setup."""
+    """Draws of one run: initial training set (its movements are the first,
+    uncounted iterations of the loop, protocol step 1) and targets."""
     a = cfg.arm_model()
     n = _n_joints(a)
     dt = _float()
@@ -386,32 +395,27 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
     k_init, k_targets, k_noise = _keys(key)
     q_init = (jnp.asarray(cfg.init_center, dt)
               + cfg.init_halfwidth * jax.random.uniform(jax.random.fold_in(k_init, 0), (cfg.n_init, n), dt, -1.0, 1.0))
-    q_init = jax.vmap(lambda q: arm_lib.wrap(a, q))(q_init)
-    k_in = jax.random.fold_in(k_init, 1)
-    x_init = jax.vmap(lambda q, i: arm_lib.measure(a, q, jax.random.fold_in(k_in, i), sigma))(
-        q_init, jnp.arange(cfg.n_init))
+    k_pre = jax.random.fold_in(k_init, 1)
     targets, _ = make_targets(cfg, k_targets)
-    if cfg.n_init > 0:
-        q_arm, x_arm = q_init[-1], x_init[-1]
-    else:
-        q_arm = arm_lib.wrap(a, jnp.asarray(cfg.init_center, dt))
-        x_arm = arm_lib.measure(a, q_arm, jax.random.fold_in(k_in, 0), sigma)
     if cfg.learns:
         lcfg = cfg.lwpr_config()
         model = lwpr.init(lcfg)
-        if cfg.n_init > 0:
-            model = lwpr.fit(lcfg, model, x_init, q_init)
-        n_upd = jnp.asarray(cfg.n_init, jnp.int32)
     else:
         model = None
-        n_upd = jnp.asarray(0, jnp.int32)
-    phase, q0, lms = _setup(cfg, a, model, q_arm, x_arm, targets[0])
+    zq = jnp.zeros((n,), dt)
+    phase, q0, lms = jnp.asarray(_PRE, jnp.int32), zq, lm.init(zq, jnp.zeros((2,), dt), cfg.lam0)
+    if cfg.n_init == 0:  # no initial set: start at the box centre, measured once
+        q_arm = arm_lib.wrap(a, jnp.asarray(cfg.init_center, dt))
+        x_arm = arm_lib.measure(a, q_arm, jax.random.fold_in(k_pre, 0), sigma)
+        phase, q0, lms = _setup(cfg, a, model, q_arm, x_arm, targets[0])
     T = cfg.n_targets
     return _State(
-        t=jnp.asarray(0, jnp.int32), phase=phase, q0=q0, lms=lms,
+        t=jnp.asarray(0, jnp.int32), phase=phase, pre=jnp.asarray(0, jnp.int32),
+        q_init=q_init if cfg.n_init > 0 else jnp.zeros((1, n), dt), k_pre=k_pre,
+        q0=q0, lms=lms,
         J=jnp.zeros((2, n), dt), probes=jnp.zeros((n, 2), dt),
         fd_done=jnp.asarray(False), moves_t=jnp.asarray(0, jnp.int32),
-        m=jnp.asarray(0, jnp.int32), n_upd=n_upd, model=model, sigma=sigma,
+        m=jnp.asarray(0, jnp.int32), n_upd=jnp.asarray(0, jnp.int32), model=model, sigma=sigma,
         k_noise=k_noise, targets=targets,
         out_moves=jnp.zeros((T,), jnp.int32), out_error=jnp.zeros((T,), dt),
         out_true=jnp.zeros((T,), dt), out_reached=jnp.zeros((T,), bool),
@@ -420,11 +424,18 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
 
 
 def _step(cfg: ReachConfig, s: _State) -> _State:
-    """One arm movement: command, measure, train, LM bookkeeping, maybe next target."""
+    """One arm movement: command, measure, train, LM bookkeeping, maybe next target.
+
+    The initial training set goes through the same step (phase PRE: no LM,
+    not counted), so the program holds one copy of the kinematics, the LWPR
+    update and the target setup.
+    """
     a = cfg.arm_model()
     n = _n_joints(a)
     T = cfg.n_targets
     x_d = s.targets[jnp.minimum(s.t, T - 1)]
+    is_pre = s.phase == _PRE
+    last_pre = is_pre & (s.pre >= cfg.n_init - 1)
     is_init = s.phase == _INIT
     is_probe = (s.phase >= 1) & (s.phase <= n)
     is_trial = s.phase == n + 1
@@ -433,12 +444,16 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     # The commanded configuration.
     q_probe = lm.fd_probes(s.lms.q, cfg.fd_h)[j]
     q_trial = lm.propose(s.lms, s.J, cfg.damping)
-    q_raw = jnp.where(is_init, s.q0, jnp.where(is_probe, q_probe, q_trial))
+    q_pre = s.q_init[jnp.clip(s.pre, 0, s.q_init.shape[0] - 1)]
+    q_raw = jnp.where(is_pre, q_pre, jnp.where(is_init, s.q0, jnp.where(is_probe, q_probe, q_trial)))
     q = arm_lib.wrap(a, q_raw)
 
-    # Move and measure (noise indexed by the run's movement count).
+    # Move and measure (noise indexed by the run's movement count; the
+    # initial set by its own index).
     x_true = arm_lib.fk(a, q)
-    x = _measure(x_true, jax.random.fold_in(s.k_noise, s.m), s.sigma)
+    noise = jnp.where(is_pre, _measure(jnp.zeros_like(x_true), jax.random.fold_in(s.k_pre, s.pre), 1.0),
+                      _measure(jnp.zeros_like(x_true), jax.random.fold_in(s.k_noise, s.m), 1.0))
+    x = x_true + jnp.asarray(s.sigma, x_true.dtype) * noise
     r = x_d - x
     err = jnp.sqrt(jnp.sum(r * r))
 
@@ -454,7 +469,7 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     x_acc = x_d - s.lms.r  # measurement at the last accepted configuration
     lms_acc, accepted = lm.accept(s.lms, q, r)
     lms = jax.tree.map(lambda i, t_, o: jnp.where(is_init, i, jnp.where(is_trial, t_, o)),
-                       lm.init(q, r, cfg.lam0), lms_acc, s.lms)
+                       lm.init(q, r, cfg.lam0), lms_acc, s.lms)  # PRE: unchanged
     accepted = is_trial & accepted
     rejected = is_trial & ~accepted
     probes = s.probes.at[j].set(jnp.where(is_probe, x, s.probes[j]))
@@ -492,9 +507,9 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
 
     # Target bookkeeping. A finished run (t == T) records nothing more, so
     # that batched lanes can keep stepping without a select on the state.
-    moves_t = s.moves_t + 1
+    moves_t = jnp.where(is_pre, s.moves_t, s.moves_t + 1)
     t = s.t
-    done = ((err <= cfg.tol) | (moves_t >= cfg.max_moves)) & (t < T)
+    done = ((err <= cfg.tol) | (moves_t >= cfg.max_moves)) & (t < T) & ~is_pre
     rec = lambda buf, v: buf.at[t].set(jnp.where(done, v, buf[jnp.minimum(t, T - 1)]), mode="drop")
     if cfg.learns:
         n_rfs = jnp.sum(lwpr.num_rfs(model)).astype(jnp.int32)
@@ -508,19 +523,22 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
         out_reached=rec(s.out_reached, err <= cfg.tol), out_upd=rec(s.out_upd, n_upd),
         out_rfs=rec(s.out_rfs, n_rfs))
 
-    # The next target starts from here.
-    t_next = t + 1
+    # The next target (target 0 after the initial set) starts from here.
+    t_next = jnp.where(done, t + 1, t)
+    go = done | last_pre
     ph_n, q0_n, lms_n = _setup(cfg, a, model, q, x, s.targets[jnp.minimum(t_next, T - 1)])
-    sel = lambda new, old: jnp.where(done, new, old)
+    sel = lambda new, old: jnp.where(go, new, old)
+    phase = jnp.where(is_pre, _PRE, phase)
     return s._replace(
-        t=jnp.where(done, t_next, t).astype(jnp.int32),
+        t=t_next.astype(jnp.int32),
         phase=sel(ph_n, phase).astype(jnp.int32),
+        pre=jnp.where(is_pre, s.pre + 1, s.pre).astype(jnp.int32),
         q0=sel(q0_n, s.q0),
         lms=jax.tree.map(sel, lms_n, lms),
         J=J, probes=probes,
-        fd_done=jnp.where(done, False, fd_done),
-        moves_t=jnp.where(done, 0, moves_t).astype(jnp.int32),
-        m=s.m + 1, n_upd=n_upd, model=model, **out)
+        fd_done=jnp.where(go, False, fd_done),
+        moves_t=jnp.where(go, 0, moves_t).astype(jnp.int32),
+        m=jnp.where(is_pre, s.m, s.m + 1).astype(jnp.int32), n_upd=n_upd, model=model, **out)
 
 
 def _result(cfg: ReachConfig, s: _State) -> ReachResult:

@@ -120,6 +120,11 @@ def test_resume_skips_finished_and_redoes_partial(basic, cache, tmp_path):
     shutil.copytree(basic[0], d)
     res = results(d)
     done_path, part_path = res["lm"][2], res["naive"][2]
+    # the signature holds a hash of the experiment code: restamp it in case a file of the
+    # working tree changed since the basic sweep ran
+    arrays, meta = res["lm"][0], res["lm"][1]
+    meta["signature"]["code"] = app.code_hash()
+    app.save_npz(done_path, arrays, meta)
     done_bytes, done_mtime = open(done_path, "rb").read(), os.stat(done_path).st_mtime_ns
     with open(part_path, "r+b") as f:  # a job killed mid-write: a half file
         f.truncate(os.path.getsize(part_path) // 2)

@@ -186,8 +186,14 @@ def test_common_random_numbers_across_sigma_and_method():
     """Same seed: same initial set and targets; noise = sigma * the same draws."""
     cfg_lm = reach.ReachConfig(method="lm", **TINY)
     key = jax.random.PRNGKey(7)
-    init = jax.jit(reach._init, static_argnums=0)
-    s0, s1, s2 = (init(cfg_lm, key, s) for s in (0.0, 0.02, 0.05))
+
+    @jax.jit
+    def start(sigma):  # draws + the uncounted initial-set movements
+        s = reach._init(cfg_lm, key, sigma)
+        return jax.lax.fori_loop(0, cfg_lm.n_init, lambda i, s: reach._step(cfg_lm, s), s)
+
+    s0, s1, s2 = (start(s) for s in (0.0, 0.02, 0.05))
+    assert int(s0.m) == 0 and int(s0.phase) == 1 and int(s0.t) == 0
     e1 = np.asarray(s1.lms.r - s0.lms.r)
     e2 = np.asarray(s2.lms.r - s0.lms.r)
     assert np.linalg.norm(e1) > 0

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import platform
 import shlex
 import sys
 
@@ -61,14 +60,7 @@ from jlearn.drive import camera, car, scenario, track  # noqa: E402
 from jlearn.drive.scenario import DriveConfig, Phase  # noqa: E402
 
 
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from machine import cpu_model  # noqa: E402
 
 
 def timed(fn, repeats):

@@ -15,7 +15,6 @@ import datetime
 import functools
 import os
 import pathlib
-import platform
 import shlex
 import sys
 import time
@@ -28,14 +27,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from jlearn import gist  # noqa: E402
 
 
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from machine import cpu_model  # noqa: E402
 
 
 def command() -> str:

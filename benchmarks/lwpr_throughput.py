@@ -26,6 +26,7 @@ import sys
 import time
 
 import numpy as np
+from machine import cpu_model
 
 
 def parse():
@@ -71,15 +72,7 @@ def main():
         ncores = len(os.sched_getaffinity(0))
     except AttributeError:
         ncores = os.cpu_count()
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    cpu = cpu_model()
     dtype = "float64" if args.x64 else "float32"
     cmd = " ".join(shlex.quote(a) for a in [os.path.basename(sys.executable)] + sys.argv)
     head = [

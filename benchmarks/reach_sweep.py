@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jlearn import reach
+from machine import cpu_model
 
 VARIANTS = {
     "lm": dict(method="lm"),
@@ -42,12 +43,7 @@ SIGMAS = (0.005, 0.03, 0.06)
 
 
 def machine() -> list[str]:
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    cpu = cpu_model()
     d = jax.devices()
     return [
         f"- command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",

@@ -1,0 +1,1 @@
+- method=integrated_model

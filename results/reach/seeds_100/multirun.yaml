@@ -1,0 +1,246 @@
+hydra:
+  run:
+    dir: results/${experiment.name}/${sweep_name}/run_${method.name}
+  sweep:
+    dir: results/${experiment.name}/${sweep_name}
+    subdir: ${hydra.job.override_dirname}
+  launcher:
+    _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
+  sweeper:
+    _target_: hydra._internal.core_plugins.basic_sweeper.BasicSweeper
+    max_batch_size: null
+    params:
+      method: lm,naive,integrated,integrated_model
+  help:
+    app_name: ${hydra.job.name}
+    header: '${hydra.help.app_name} is powered by Hydra.
+
+      '
+    footer: 'Powered by Hydra (https://hydra.cc)
+
+      Use --hydra-help to view Hydra specific help
+
+      '
+    template: '${hydra.help.header}
+
+      == Configuration groups ==
+
+      Compose your configuration from those groups (group=option)
+
+
+      $APP_CONFIG_GROUPS
+
+
+      == Config ==
+
+      Override anything in the config (foo.bar=value)
+
+
+      $CONFIG
+
+
+      ${hydra.help.footer}
+
+      '
+  hydra_help:
+    template: 'Hydra (${hydra.runtime.version})
+
+      See https://hydra.cc for more info.
+
+
+      == Flags ==
+
+      $FLAGS_HELP
+
+
+      == Configuration groups ==
+
+      Compose your configuration from those groups (For example, append hydra/job_logging=disabled
+      to command line)
+
+
+      $HYDRA_CONFIG_GROUPS
+
+
+      Use ''--cfg hydra'' to Show the Hydra config.
+
+      '
+    hydra_help: ???
+  hydra_logging:
+    version: 1
+    formatters:
+      simple:
+        format: '[%(asctime)s][HYDRA] %(message)s'
+    handlers:
+      console:
+        class: logging.StreamHandler
+        formatter: simple
+        stream: ext://sys.stdout
+    root:
+      level: INFO
+      handlers:
+      - console
+    loggers:
+      logging_example:
+        level: DEBUG
+    disable_existing_loggers: false
+  job_logging:
+    version: 1
+    formatters:
+      simple:
+        format: '[%(asctime)s][%(name)s][%(levelname)s] - %(message)s'
+    handlers:
+      console:
+        class: logging.StreamHandler
+        formatter: simple
+        stream: ext://sys.stdout
+      file:
+        class: logging.FileHandler
+        formatter: simple
+        filename: ${hydra.runtime.output_dir}/${hydra.job.name}.log
+    root:
+      level: INFO
+      handlers:
+      - console
+      - file
+    disable_existing_loggers: false
+  env: {}
+  mode: MULTIRUN
+  searchpath: []
+  callbacks:
+    jlearn:
+      _target_: jlearn.app.JLearnCallback
+  output_subdir: .hydra
+  overrides:
+    hydra: []
+    task: []
+  job:
+    name: app
+    chdir: null
+    override_dirname: ''
+    id: ???
+    num: ???
+    config_name: seeds_100
+    env_set: {}
+    env_copy: []
+    config:
+      override_dirname:
+        kv_sep: '='
+        item_sep: ','
+        exclude_keys:
+        - hydra/launcher
+        - hydra.launcher.n_jobs
+        - progress
+        - resume
+        - report.enabled
+        - report.plots
+        - report.n_boot
+        - report.last_n
+        - jax.platforms
+        - jax.cache_dir
+        - jax.preallocate
+  runtime:
+    version: 1.3.8
+    version_base: '1.3'
+    cwd: /work/main
+    config_sources:
+    - path: hydra.conf
+      schema: pkg
+      provider: hydra
+    - path: /work/main/configs
+      schema: file
+      provider: main
+    - path: /work/main/sweeps
+      schema: file
+      provider: command-line
+    - path: ''
+      schema: structured
+      provider: schema
+    output_dir: ???
+    choices:
+      lwpr: reach
+      noise: paper
+      method: integrated
+      arm: planar3
+      experiment: reach
+      hydra/env: default
+      hydra/callbacks: null
+      hydra/job_logging: default
+      hydra/hydra_logging: default
+      hydra/hydra_help: default
+      hydra/help: default
+      hydra/sweeper: basic
+      hydra/launcher: basic
+      hydra/output: default
+  verbose: false
+experiment:
+  name: reach
+  tol: 0.15
+  max_moves: 100
+  n_init: 15
+  init_center:
+  - 0.3
+  - 0.9
+  - 0.9
+  init_halfwidth: 0.15
+  cluster_angles:
+  - 100.0
+  - 190.0
+  - 280.0
+  - 10.0
+  cluster_radius:
+  - 4.0
+  - 6.0
+  cluster_jitter: 10.0
+  disc_radius: 0.6
+  n_per_cluster: 50
+  runs: 100
+  seed: 0
+  first_run: 0
+arm:
+  name: planar3
+  limits: null
+method:
+  name: integrated
+  method: integrated
+  jacobian: hybrid
+  damping: diag
+  lam0: 1.0
+  fd_h: 0.2
+  w_cut: 0.2
+  fd_lam_reset: false
+  ascent_steps: 8
+  bisect_steps: 8
+noise:
+  levels:
+  - 0.005
+  - 0.03
+  - 0.06
+  labels:
+  - low
+  - medium
+  - high
+lwpr:
+  init_D: 400.0
+  init_alpha: 50.0
+  w_gen: 0.2
+  norm_in: 15.0
+  norm_out: 1.0
+  diag_only: true
+  meta: false
+  update_D: true
+  max_rfs: 128
+  cutoff: 0.001
+report:
+  enabled: true
+  last_n: 100
+  n_boot: 10000
+  plots: true
+jax:
+  platforms: cpu
+  cache_dir: ~/.cache/jlearn/jax
+  preallocate: null
+  x64: false
+sweep_name: seeds_100
+progress: true
+resume: true

@@ -8,7 +8,7 @@ scenario runs it (`run_chunk`: a jitted lax.scan over frames). The target
 One CPU core (pins the process and turns XLA's threading off):
     python benchmarks/drive_frame.py --cores 1 --cars 1
 The vmapped batches (each car with its own LWPR model, as the scenario's
-seeds; the lead runs the GPU part):
+seeds; on a GPU, `benchmarks/run_gpu.sh` runs this row set):
     python benchmarks/drive_frame.py --cores 0 --cars 1 64 1024 --pca 256 32
 Prints a Markdown table and writes results/bench/drive_frame_<platform>.md.
 """

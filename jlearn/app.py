@@ -240,6 +240,17 @@ def _export(cls: type) -> type:
     return cls
 
 
+def _field_default(f: dataclasses.Field, default, missing):
+    """A dataclass field's value in `default` (an instance) or its declared default."""
+    if default is not None:
+        return getattr(default, f.name)
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return missing
+
+
 def schema_of(cls: type, default: Any = None, name: Optional[str] = None) -> type:
     """A structured-config dataclass mirroring dataclass `cls` (defaults from `default`)."""
     try:
@@ -250,14 +261,7 @@ def schema_of(cls: type, default: Any = None, name: Optional[str] = None) -> typ
     for f in dataclasses.fields(cls):
         if not f.init:
             continue
-        if default is not None:
-            v = getattr(default, f.name)
-        elif f.default is not dataclasses.MISSING:
-            v = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            v = f.default_factory()
-        else:
-            v = MISSING
+        v = _field_default(f, default, MISSING)
         if dataclasses.is_dataclass(v) and not isinstance(v, type):
             sub = schema_of(type(v), v)
             specs.append((f.name, sub, field(default_factory=sub)))
@@ -288,14 +292,7 @@ def build_dataclass(cls: type, data: Dict[str, Any], default: Any = None) -> Any
         if not f.init or f.name not in data:
             continue
         v = data[f.name]
-        if default is not None:
-            dv = getattr(default, f.name)
-        elif f.default is not dataclasses.MISSING:
-            dv = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            dv = f.default_factory()
-        else:
-            dv = None
+        dv = _field_default(f, default, None)
         if dataclasses.is_dataclass(dv) and isinstance(v, dict):
             v = build_dataclass(type(dv), v, dv)
         elif isinstance(dv, tuple) and dv and dataclasses.is_dataclass(dv[0]) and isinstance(

@@ -320,11 +320,6 @@ def ascend(cfg: ReachConfig, model, x_d):
     return jnp.where(found, hi, x)
 
 
-def _measure(x_true, key, sigma):
-    """arm.measure from an already computed tip position (one MJX pass per movement)."""
-    return x_true + jnp.asarray(sigma, x_true.dtype) * jax.random.normal(key, x_true.shape, x_true.dtype)
-
-
 def _pinv_tall(G):
     """pinv of a tall (n, 2) matrix: (G^T G)^-1 G^T, closed-form 2x2 inverse.
 
@@ -335,7 +330,7 @@ def _pinv_tall(G):
     """
     A = G.T @ G
     a, b, d = A[0, 0], A[0, 1], A[1, 1]
-    tr, det = a + d, a * d - b * b
+    tr = a + d
     disc = jnp.sqrt(jnp.maximum(0.25 * (a - d) ** 2 + b * b, 0.0))
     l1, l2 = 0.5 * tr + disc, 0.5 * tr - disc  # eigenvalues, l1 >= l2
     eps = jnp.finfo(G.dtype).eps * max(G.shape) * 10
@@ -451,8 +446,8 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     # Move and measure (noise indexed by the run's movement count; the
     # initial set by its own index).
     x_true = arm_lib.fk(a, q)
-    noise = jnp.where(is_pre, _measure(jnp.zeros_like(x_true), jax.random.fold_in(s.k_pre, s.pre), 1.0),
-                      _measure(jnp.zeros_like(x_true), jax.random.fold_in(s.k_noise, s.m), 1.0))
+    noise = jnp.where(is_pre, jax.random.normal(jax.random.fold_in(s.k_pre, s.pre), x_true.shape, x_true.dtype),
+                      jax.random.normal(jax.random.fold_in(s.k_noise, s.m), x_true.shape, x_true.dtype))
     x = x_true + jnp.asarray(s.sigma, x_true.dtype) * noise
     r = x_d - x
     err = jnp.sqrt(jnp.sum(r * r))

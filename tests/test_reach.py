@@ -203,7 +203,7 @@ def test_common_random_numbers_across_sigma_and_method():
     a = cfg_lm.arm_model()
     q = jnp.array([0.3, -1.2, 2.0])
     k = jax.random.PRNGKey(1)
-    np.testing.assert_array_equal(np.asarray(reach._measure(arm_lib.fk(a, q), k, 0.03)),
+    np.testing.assert_array_equal(np.asarray(arm_lib.add_noise(arm_lib.fk(a, q), k, 0.03)),
                                   np.asarray(arm_lib.measure(a, q, k, 0.03)))
 
 

@@ -113,7 +113,8 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra: []
-    task: []
+    task:
+    - progress=false
   job:
     name: app
     chdir: null
@@ -239,5 +240,5 @@ jax:
   preallocate: null
   x64: false
 sweep_name: paper
-progress: true
+progress: false
 resume: true

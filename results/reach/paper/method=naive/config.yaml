@@ -67,5 +67,5 @@ jax:
   preallocate: null
   x64: false
 sweep_name: paper
-progress: true
+progress: false
 resume: true

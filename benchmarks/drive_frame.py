@@ -77,8 +77,9 @@ def timed(fn, repeats):
 
 
 def setup(k: int, max_rfs):
-    """World, a PCA basis from 300 teacher frames and a trained LWPR model (the
-    cost per frame depends on shapes only: every RF slot is computed)."""
+    """World, a PCA basis from 300 teacher frames and an LWPR model trained on
+    them (its RFs set the cost of an update: the RFs that take part in it are
+    learned, `learn_chunk` slots at a time)."""
     kw = {} if max_rfs is None else {"max_rfs": max_rfs}
     cfg = DriveConfig(pca_dim=k, phases=(Phase("bench", laps=1.0, demo_corners=1000),), chunk=30,
                       pca_laps=0.5, **kw)
@@ -183,7 +184,7 @@ def main(a):
         "",
         "One frame = `scenario.frame` (render + Gist + PCA + LWPR predict, + LWPR update "
         "when manual, + teacher, operator, car step) inside the scenario's jitted scan. "
-        "Cost depends on shapes only (every RF slot is computed). Wall: elapsed; CPU: "
+        "An LWPR update costs in proportion to the RFs that take part in it. Wall: elapsed; CPU: "
         "process CPU time (all threads), the cost on a core of its own when the machine "
         "is shared.", "",
         "| PCA dims | cars | frame kind | frames per call | wall ms/frame (median) | "

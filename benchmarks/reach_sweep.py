@@ -106,12 +106,23 @@ def main(argv=None):
     ap.add_argument("--runs", default="", help="comma list of runs per cell to time, e.g. 10,100,1000,10000")
     ap.add_argument("--devices", default="", help="comma list of device counts for the scaling table")
     ap.add_argument("--methods", default=",".join(DEFAULT), help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--big-methods", default="",
+                    help="variants timed at the --runs sizes >= 10000 (default: --methods)")
     ap.add_argument("--n-per-cluster", type=int, default=50)
     ap.add_argument("--max-rfs", type=int, default=None)
     ap.add_argument("--out", default=None, help="output .md (default results/bench/reach_sweep_<platform>.md)")
     args = ap.parse_args(argv)
 
     methods = [m for m in args.methods.split(",") if m]
+    big_methods = [m for m in (args.big_methods or args.methods).split(",") if m]
+    out = args.out or os.path.join("results", "bench", f"reach_sweep_{jax.default_backend()}.md")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+
+    def flush():
+        """Write the table so far: a run cut short by a time limit keeps its rows."""
+        with open(out, "w") as f:
+            f.write("\n".join(lines) + "\n")
+
     extra = dict(n_per_cluster=args.n_per_cluster)
     if args.max_rfs:
         extra["max_rfs"] = args.max_rfs
@@ -135,6 +146,7 @@ def main(argv=None):
             pc, pr = CPU_TIMES[-1]
             lines.append(f"| {m} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
             print(lines[-1], flush=True)
+            flush()
         t_all = time.perf_counter() - t_all
         pcs = np.sum(CPU_TIMES[-len(cfgs):], axis=0)
         lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
@@ -159,9 +171,12 @@ def main(argv=None):
         for R in [int(x) for x in args.runs.split(",")]:
             keys = jax.random.split(jax.random.PRNGKey(1), R)
             for m, cfg in cfgs.items():
+                if R >= 10000 and m not in big_methods:
+                    continue
                 c, r, _ = timed_batch(cfg, keys, sig)
                 lines.append(f"| {m} | {R} | {c:.1f} | {r:.2f} | {1e3 * r / (R * len(SIGMAS)):.2f} |")
                 print(lines[-1], flush=True)
+                flush()
         lines.append("")
 
     if args.devices:
@@ -182,12 +197,10 @@ def main(argv=None):
                     sp = f"{base / r:.2f}" if base else "-"
                     lines.append(f"| {m} | {R} | {nd} | {c:.1f} | {r:.2f} | {sp} |")
                     print(lines[-1], flush=True)
+                    flush()
         lines.append("")
 
-    out = args.out or os.path.join("results", "bench", f"reach_sweep_{jax.default_backend()}.md")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as f:
-        f.write("\n".join(lines) + "\n")
+    flush()
     print(f"wrote {out}")
 
 

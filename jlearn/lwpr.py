@@ -13,6 +13,9 @@ Layout: fixed capacity. Every submodel holds ``max_rfs`` RF slots with an
 With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 (the reference only reads and writes their diagonals then). Masked slots and
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
+An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
+time) and learns in those only; ``fit`` carries the slots packed into two
+arrays (`_pack`).
 
 All functions handle ONE model; batch with ``jax.vmap`` over states.
 
@@ -83,7 +86,11 @@ class LWPRConfig:
 
     Every parameter of the algorithm doc with the reference's defaults, plus
     ``n_out``, ``max_rfs`` (RF slots per output), ``max_proj`` (projection
-    slots; None -> n_in, the reference's behaviour) and ``kernel``.
+    slots; None -> n_in, the reference's behaviour), ``kernel`` and
+    ``learn_chunk``: the participating RFs of a sample are gathered and
+    learned this many slots at a time (as many rounds as needed, so the
+    result is the same), instead of computing every one of the ``max_rfs``
+    slots; 0 computes every slot.
     ``init_D``/``init_alpha`` accept a scalar, a vector (diagonal) or a
     matrix; ``norm_in``/``norm_out`` a scalar or a vector.
     """
@@ -109,6 +116,7 @@ class LWPRConfig:
     add_threshold: float = 0.5
     kernel: str = "gaussian"
     max_proj: int | None = None
+    learn_chunk: int = 16
 
     def __post_init__(self):
         def bad(field, value, why):
@@ -121,6 +129,10 @@ class LWPRConfig:
             if v < 1:
                 bad(f, v, "must be >= 1")
             object.__setattr__(self, f, int(v))
+        lc = self.learn_chunk
+        if isinstance(lc, bool) or not isinstance(lc, (int, np.integer)) or lc < 0:
+            bad("learn_chunk", lc, "must be an int >= 0")
+        object.__setattr__(self, "learn_chunk", int(lc))
         n = self.n_in
         for f in ("diag_only", "update_D", "meta"):
             v = getattr(self, f)
@@ -608,26 +620,17 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     return M, D, alpha, b, hm, H, rr, ok0
 
 
-def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
-    """One sample for one submodel (doc, "update(x, y) for one submodel").
+def _learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, keep=True):
+    """Step 3 of the update (doc, steps 3a-3f) for the slots of `rf` (leading
+    axis: any number of slots) with activations w and participation mask part.
 
-    rf: RFState with leading axis K. Returns (rf, num, den, overflow,
-    proj_overflow, pruned): num/den are sum w (yhat+beta0) and sum w over the
-    trustworthy updated RFs (doc, step 3c)."""
-    n, K, R = cfg.n_in, cfg.max_rfs, cfg.n_proj
-    ks = jnp.arange(K)
+    Slots are independent here; those with part false come back unchanged
+    (with keep false they come back changed: for a caller that discards them).
+    Returns (rf, num, den, proj_overflow): num/den are sum w (yhat+beta0) and
+    sum w over the trustworthy participating RFs (doc, step 3c)."""
+    n, R = cfg.n_in, cfg.n_proj
+    K = w.shape[0]
     rs = jnp.arange(R)
-
-    # Step 2: activations and the two most active RFs.
-    dx = xn[None, :] - rf.c
-    q = _quad(cfg, rf.D, dx)
-    w = jnp.where(rf.active, _kernel(cfg, q), 0.0)
-    i1 = jnp.argmax(w)
-    w1 = w[i1]
-    w_rest = jnp.where(ks == i1, -1.0, w)
-    i2 = jnp.argmax(w_rest)
-    w2 = jnp.maximum(w_rest[i2], 0.0)
-    part = rf.active & (w > W_UPDATE)  # RFs updated by this sample
 
     # Step 3a: weighted means with S = lambda_0 sum_w_0 (old values).
     S = _forget(rf.sum_w[:, 0], rf.omega[:, 0])
@@ -758,46 +761,206 @@ def _update_sub(cfg: LWPRConfig, rf: RFState, blank: RFState, xn, yn):
     def keep_part(a_new, a_old):
         return jnp.where(part.reshape((K,) + (1,) * (a_new.ndim - 1)), a_new, a_old)
 
-    rf2 = jax.tree_util.tree_map(keep_part, new, rf)
+    if keep:
+        new = jax.tree_util.tree_map(keep_part, new, rf)
+    return new, num, den, proj_overflow
 
-    # Step 4: add an RF, or prune.
-    need = w1 <= cfg.w_gen
-    free = ~rf.active
-    has_free = jnp.any(free)
-    slot = jnp.argmax(free)
+
+# Packed slots: every float field of a slot in one row, the int/bool fields in
+# another, so that gathering, scattering or carrying the slots is one array
+# operation instead of one per field.
+
+
+def _pack(rfs: RFState, lead: int):
+    """RFState with `lead` leading axes -> (floats (..., F), ints (..., 3))."""
+    shape = rfs.active.shape[:lead]
+    fl = [a.reshape(shape + (-1,)) for a in rfs if jnp.issubdtype(a.dtype, jnp.floating)]
+    ints = jnp.stack([rfs.active.astype(jnp.int32), rfs.trustworthy.astype(jnp.int32),
+                      rfs.n_reg], axis=-1)
+    return jnp.concatenate(fl, axis=-1), ints
+
+
+def _unpack(blank: RFState, fl, ints):
+    """Inverse of `_pack`; `blank` (one slot) gives the field shapes."""
+    shape = ints.shape[:-1]
+    out, off = {}, 0
+    for name, a in zip(RFState._fields, blank):
+        if jnp.issubdtype(a.dtype, jnp.floating):
+            size = int(np.prod(a.shape, dtype=np.int64))
+            out[name] = fl[..., off:off + size].reshape(shape + a.shape)
+            off += size
+    out["active"] = ints[..., 0] > 0
+    out["trustworthy"] = ints[..., 1] > 0
+    out["n_reg"] = ints[..., 2]
+    return RFState(**out)
+
+
+class _Packed(NamedTuple):
+    """The slots of a submodel as two arrays (`_pack`): the carry of `fit`."""
+
+    fl: jax.Array
+    ints: jax.Array
+
+
+# Slot access for either store: an RFState (one array per field; `update`,
+# which then touches only the rows it changes) or _Packed (`fit`, where two
+# carried arrays beat one per field).
+
+
+def _view(blank, store) -> RFState:
+    return store if isinstance(store, RFState) else _unpack(blank, *store)
+
+
+def _take(blank, store, idx) -> RFState:
+    """Rows idx (clipped into range) as an RFState."""
+    take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
+    if isinstance(store, RFState):
+        return jax.tree_util.tree_map(take, store)
+    return _unpack(blank, take(store.fl), take(store.ints))
+
+
+def _put(store, idx, sub: RFState):
+    """Rows idx set from sub; out-of-range indices are dropped."""
+    put = lambda a, v: a.at[idx].set(v, mode="drop")  # noqa: E731
+    if isinstance(store, RFState):
+        return jax.tree_util.tree_map(put, store, sub)
+    return _Packed(*map(put, store, _pack(sub, 1)))
+
+
+def _set_row(store, i, one: RFState, do):
+    """Row i set from the one-slot RFState `one` where do."""
+    put = lambda a, v: a.at[i].set(jnp.where(do, v, a[i]))  # noqa: E731
+    if isinstance(store, RFState):
+        return jax.tree_util.tree_map(put, store, one)
+    return _Packed(*map(put, store, _pack(one, 0)))
+
+
+def _like(store, rf: RFState):
+    """rf (all slots) in the kind of store."""
+    return rf if isinstance(store, RFState) else _Packed(*_pack(rf, 1))
+
+
+def _deactivate(store, mask):
+    if isinstance(store, RFState):
+        return store._replace(active=store.active & ~mask)
+    return store._replace(ints=store.ints.at[:, 0].set(jnp.where(mask, 0, store.ints[:, 0])))
+
+
+def _learn_gathered(cfg: LWPRConfig, store, blank: RFState, w, part, dx, xn, yn):
+    """`_learn` on the participating slots only: they are gathered
+    `learn_chunk` at a time (in slot order), learned, and scattered back, for
+    as many rounds as there are participating RFs. Equal to `_learn` on all
+    slots (the slots are independent in step 3); the cost follows the number
+    of participating RFs (a handful) instead of max_rfs."""
+    K, C = cfg.max_rfs, cfg.learn_chunk
+    n_part = jnp.sum(part.astype(jnp.int32))
+    rank = jnp.cumsum(part.astype(jnp.int32)) - 1
+    n_round = -(-K // C)
+    # order[j]: slot of the j-th participating RF; K (out of range) past the end.
+    order = jnp.full((n_round * C,), K, jnp.int32).at[jnp.where(part, rank, n_round * C)].set(
+        jnp.arange(K, dtype=jnp.int32), mode="drop")
+
+    def one_round(i, carry):
+        store, num, den, povf = carry
+        idx = jax.lax.dynamic_slice(order, (i * C,), (C,))
+        take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
+        sub, dn, dd, dp = _learn(cfg, _take(blank, store, idx), blank, take(w), idx < K,
+                                 take(dx), xn, yn, keep=False)
+        return _put(store, idx, sub), num + dn, den + dd, povf + dp
+
+    zero = jnp.zeros((), w.dtype)
+    carry = one_round(0, (store, zero, zero, jnp.zeros((), jnp.int32)))
+    return jax.lax.fori_loop(1, (n_part + C - 1) // C, one_round, carry)
+
+
+def _trace(cfg, D):
+    """trace(D) of one RF's metric."""
+    return jnp.sum(D) if cfg.diag_only else jnp.trace(D)
+
+
+def _update_sub(cfg: LWPRConfig, store, blank: RFState, xn, yn, finite):
+    """One sample for one submodel (doc, "update(x, y) for one submodel").
+
+    store: the slots of the submodel (RFState or _Packed, leading axis K);
+    finite false leaves them unchanged (a skipped sample). Returns (store,
+    num, den, overflow, proj_overflow, pruned): num/den are sum w (yhat+beta0)
+    and sum w over the trustworthy updated RFs (doc, step 3c)."""
+    K = cfg.max_rfs
+    ks = jnp.arange(K)
+    rf = _view(blank, store)
+
+    # Step 2: activations and the two most active RFs.
+    dx = xn[None, :] - rf.c
+    q = _quad(cfg, rf.D, dx)
+    w = jnp.where(rf.active, _kernel(cfg, q), 0.0)
+    i1 = jnp.argmax(w)
+    w1 = w[i1]
+    w_rest = jnp.where(ks == i1, -1.0, w)
+    i2 = jnp.argmax(w_rest)
+    w2 = jnp.maximum(w_rest[i2], 0.0)
+    part = rf.active & (w > W_UPDATE) & finite  # RFs updated by this sample
+
+    # Step 3: learn in every participating RF.
+    if 0 < cfg.learn_chunk < K:
+        store, num, den, proj_overflow = _learn_gathered(cfg, store, blank, w, part, dx, xn, yn)
+    else:
+        rf2, num, den, proj_overflow = _learn(cfg, rf, blank, w, part, dx, xn, yn)
+        store = _like(store, rf2)
+
+    # Step 4: add an RF (copying the nearest one if it is close and
+    # trustworthy), or prune.
+    need = (w1 <= cfg.w_gen) & finite
+    active = _view(blank, store).active
+    has_free = ~jnp.all(active)
+    slot = jnp.argmax(~active)
     do_add = need & has_free
     overflow = (need & ~has_free).astype(jnp.int32)
-    tmpl = (w1 > TEMPLATE_FRAC * cfg.w_gen) & rf2.trustworthy[i1]
-    Mi, Di, Ai = rf2.M[i1], rf2.D[i1], rf2.alpha[i1]
+    two = _take(blank, store, jnp.stack([i1, i2]))
+    near = jax.tree_util.tree_map(lambda a: a[0], two)
+    tmpl = (w1 > TEMPLATE_FRAC * cfg.w_gen) & near.trustworthy
     fresh = blank._replace(
         active=jnp.asarray(True),
         c=xn,
-        M=jnp.where(tmpl, Mi, blank.M),
-        D=jnp.where(tmpl, Di, blank.D),
-        alpha=jnp.where(tmpl, Ai, blank.alpha),
-        b=jnp.log(jnp.where(tmpl, Ai, blank.alpha) + 1e-10),
-        beta0=jnp.where(tmpl, rf2.beta0[i1], yn),
-        n_reg=jnp.where(tmpl, rf2.n_reg[i1], blank.n_reg),
+        M=jnp.where(tmpl, near.M, blank.M),
+        D=jnp.where(tmpl, near.D, blank.D),
+        alpha=jnp.where(tmpl, near.alpha, blank.alpha),
+        b=jnp.log(jnp.where(tmpl, near.alpha, blank.alpha) + 1e-10),
+        beta0=jnp.where(tmpl, near.beta0, yn),
+        n_reg=jnp.where(tmpl, near.n_reg, blank.n_reg),
     )
-    at_slot = do_add & (ks == slot)
-
-    def put(a, v):
-        return jnp.where(at_slot.reshape((K,) + (1,) * (a.ndim - 1)), v[None], a)
-
-    rf3 = jax.tree_util.tree_map(put, rf2, fresh)
-    tr = rf2.D if cfg.diag_only else _diag(rf2.D)
-    tr = _rsum(tr)
-    prune = (~need) & (w2 > cfg.w_prune)
+    store = _set_row(store, slot, fresh, do_add)
+    prune = (~need) & (w2 > cfg.w_prune) & finite
     # Remove the narrower of the two (larger trace(D)), as the doc chooses.
-    victim = jnp.where(tr[i1] > tr[i2], i1, i2)
-    active = jnp.where(prune & (ks == victim), False, rf3.active)
-    rf3 = rf3._replace(active=active)
-    return rf3, num, den, overflow, proj_overflow, prune.astype(jnp.int32)
+    victim = jnp.where(_trace(cfg, two.D[0]) > _trace(cfg, two.D[1]), i1, i2)
+    store = _deactivate(store, prune & (ks == victim))
+    return store, num, den, overflow, proj_overflow, prune.astype(jnp.int32)
 
 
 def _consts(cfg):
     dt = _fdtype()
     return (jnp.asarray(cfg.norm_in_vector(), dt), jnp.asarray(cfg.norm_out_vector(), dt))
+
+
+def _update_store(cfg: LWPRConfig, store, counters, x, y):
+    """`update` on the slots in either store (leading axes (n_out, K)) and the
+    counters (the LWPRState fields after rfs). Returns ((store, counters), y_pred)."""
+    dt = _fdtype()
+    x = jnp.asarray(x, dt).reshape((cfg.n_in,))
+    y = jnp.asarray(y, dt).reshape((cfg.n_out,))
+    norm_in, norm_out = _consts(cfg)
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    xn = jnp.where(finite, x, 0.0) / norm_in
+    yn = jnp.where(finite, y, 0.0) / norm_out
+    blank = _blank_rf(cfg, dt)
+    store, num, den, ovf, povf, pr = jax.vmap(
+        functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0, None))(
+        store, blank, xn, yn, finite)
+    y_pred = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0) * norm_out
+    n_overflow, n_proj_overflow, n_pruned, n_skipped, n_updates = counters
+    ok = finite.astype(jnp.int32)
+    counters = (n_overflow + ovf, n_proj_overflow + povf, n_pruned + pr,
+                n_skipped + 1 - ok, n_updates + ok)
+    return (store, counters), jnp.where(finite, y_pred, 0.0)
 
 
 def update(cfg: LWPRConfig, state: LWPRState, x, y):
@@ -807,72 +970,24 @@ def update(cfg: LWPRConfig, state: LWPRState, x, y):
     participating RFs (doc, step 3c), in output units; 0 where none. A
     sample with a non-finite entry leaves the model untouched, is counted in
     ``n_skipped`` and returns y_pred = 0."""
-    dt = _fdtype()
-    x = jnp.asarray(x, dt).reshape((cfg.n_in,))
-    y = jnp.asarray(y, dt).reshape((cfg.n_out,))
-    norm_in, norm_out = _consts(cfg)
-    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
-    xn = jnp.where(finite, x, 0.0) / norm_in
-    yn = jnp.where(finite, y, 0.0) / norm_out
-    blank = _blank_rf(cfg, dt)
-    rfs, num, den, ovf, povf, pr = jax.vmap(functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0))(
-        state.rfs, blank, xn, yn)
-    y_pred = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0) * norm_out
-    new = LWPRState(
-        rfs=rfs,
-        n_overflow=state.n_overflow + ovf,
-        n_proj_overflow=state.n_proj_overflow + povf,
-        n_pruned=state.n_pruned + pr,
-        n_skipped=state.n_skipped,
-        n_updates=state.n_updates + 1,
-    )
-    new = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, state)
-    new = new._replace(n_skipped=state.n_skipped + (~finite).astype(jnp.int32))
-    return new, jnp.where(finite, y_pred, 0.0)
-
-
-def _pack(rfs: RFState):
-    """RFState -> (floats (O, K, F), ints (O, K, 3)): the scan in `fit` carries
-    two arrays instead of 28, so each step writes two buffers (one fusion
-    each) instead of one buffer (and a defensive copy) per field."""
-    O, K = rfs.active.shape
-    fl = [a.reshape(O, K, -1) for a in rfs if jnp.issubdtype(a.dtype, jnp.floating)]
-    ints = jnp.stack([rfs.active.astype(jnp.int32), rfs.trustworthy.astype(jnp.int32),
-                      rfs.n_reg], axis=-1)
-    return jnp.concatenate(fl, axis=-1), ints
-
-
-def _unpack(like: RFState, packed):
-    """Inverse of _pack, with the shapes of `like`."""
-    fl, ints = packed
-    out, off = {}, 0
-    for name, a in zip(RFState._fields, like):
-        if jnp.issubdtype(a.dtype, jnp.floating):
-            size = int(np.prod(a.shape[2:], dtype=np.int64))
-            out[name] = fl[..., off:off + size].reshape(a.shape)
-            off += size
-    out["active"] = ints[..., 0] > 0
-    out["trustworthy"] = ints[..., 1] > 0
-    out["n_reg"] = ints[..., 2]
-    return RFState(**out)
+    (rfs, counters), y_pred = _update_store(cfg, state.rfs, tuple(state[1:]), x, y)
+    return LWPRState(rfs, *counters), y_pred
 
 
 def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
     """Learn a stream of samples X (T, n_in), Y (T, n_out) in order (lax.scan);
-    the same result as calling `update` on each sample."""
-    like = state.rfs
+    the same result as calling `update` on each sample. The scan carries the
+    packed slots: two buffers per step instead of one per field."""
 
     def step(carry, xy):
-        packed, rest = carry
-        st = LWPRState(_unpack(like, packed), *rest)
-        st, _ = update(cfg, st, xy[0], xy[1])
-        return (_pack(st.rfs), tuple(st[1:])), None
+        return _update_store(cfg, *carry, xy[0], xy[1])[0], None
 
     dt = _fdtype()
     X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))
     Y = jnp.asarray(Y, dt).reshape((-1, cfg.n_out))
-    (packed, rest), _ = jax.lax.scan(step, (_pack(state.rfs), tuple(state[1:])), (X, Y))
-    return LWPRState(_unpack(like, packed), *rest)
+    start = (_Packed(*_pack(state.rfs, 2)), tuple(state[1:]))
+    (packed, counters), _ = jax.lax.scan(step, start, (X, Y))
+    return LWPRState(_unpack(_blank_rf(cfg, dt), *packed), *counters)
 
 
 # --------------------------------------------------------------------------

@@ -177,7 +177,11 @@ class ReachConfig:
             n_in=2, n_out=_n_joints(self.arm_model()), max_rfs=self.max_rfs,
             init_D=self.init_D, init_alpha=self.init_alpha, w_gen=self.w_gen,
             diag_only=self.diag_only, meta=self.meta, norm_in=self.norm_in,
-            norm_out=self.norm_out, update_D=self.update_D)
+            norm_out=self.norm_out, update_D=self.update_D,
+            # Exploration packs RFs densely around the targets: tens of them
+            # take part in an update, where computing every slot is faster
+            # than gathering them (benchmarks/reach_sweep.py).
+            learn_chunk=0)
 
 
 class ReachResult(NamedTuple):

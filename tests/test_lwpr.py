@@ -373,6 +373,29 @@ def test_vmap_equals_separate_runs():
     assert len(set(ks)) > 1  # the 16 models differ
 
 
+@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm"])
+def test_learn_chunk_equals_every_slot(name):
+    """Gathering the participating RFs in chunks of 1 or 3 (many rounds per
+    sample) gives the model that computing every slot gives, also under vmap
+    (where the rounds of different models differ)."""
+    kw, Xs, Ys, Xt = _case(name)
+    Xs, Ys = Xs[:300], Ys[:300]
+    dense = lwpr.LWPRConfig(max_rfs=32, learn_chunk=0, **kw)
+    sd, pd = stream_j(dense, lwpr.init(dense), Xs, Ys)
+    for chunk in (1, 3):
+        cfg = dataclasses.replace(dense, learn_chunk=chunk)
+        sc, pc = stream_j(cfg, lwpr.init(cfg), Xs, Ys)
+        assert _tree_rel(sc, sd) < 1e-12
+        assert rel(pc, pd) < 1e-12
+    two = (Xs, Xs[::-1]), (Ys, Ys[::-1])
+    XB, YB = (jnp.stack(t) for t in two)
+    fit_b = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))
+    sb = fit_b(XB, YB)
+    for i in range(2):
+        si, _ = stream_j(dense, lwpr.init(dense), XB[i], YB[i])
+        assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), si) < 1e-9
+
+
 # ---------------------------------------------------------------------------
 # Robustness: bad configs, NaN samples, capacity, masking, persistence
 # ---------------------------------------------------------------------------
@@ -400,6 +423,8 @@ BAD = [
     (dict(n_in=2, init_lambda=1.5), "init_lambda"),
     (dict(n_in=2, init_S2=0.0), "init_S2"),
     (dict(n_in=2, meta="yes"), "meta"),
+    (dict(n_in=2, learn_chunk=-1), "learn_chunk"),
+    (dict(n_in=2, learn_chunk=2.5), "learn_chunk"),
 ]
 
 

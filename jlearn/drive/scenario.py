@@ -479,7 +479,10 @@ def fit_perception(cfg: DriveConfig, G):
     lcfg = lwpr.LWPRConfig(n_in=cfg.pca_dim, n_out=1, max_rfs=cfg.max_rfs, norm_in=norm_in,
                            norm_out=1.0, init_D=init_D, init_alpha=cfg.init_alpha,
                            w_gen=cfg.w_gen, diag_only=True, meta=False, max_proj=cfg.max_proj,
-                           update_D=cfg.update_D)
+                           update_D=cfg.update_D,
+                           # The wide RFs here overlap: ~80% of them take part in an
+                           # update, where computing every slot beats gathering them.
+                           learn_chunk=0)
     info = dict(norm_in=norm_in, d2_med=d2, init_D=init_D, n_pca_frames=int(G.shape[0]),
                 explained=float(np.sum(np.asarray(p.variances)) /
                                 np.sum(np.var(np.asarray(G, np.float64), axis=0, ddof=1))))

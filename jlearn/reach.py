@@ -427,8 +427,30 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
 
     The initial training set goes through the same step (phase PRE: no LM,
     not counted), so the program holds one copy of the kinematics, the LWPR
-    update and the target setup.
+    update and the target setup. The setup of the next target (`_start`, with
+    the integrated method's ascent) runs only when a target is done.
     """
+    s, go, q, x = _move(cfg, s)
+    phase, q0, lms = jax.lax.cond(go, lambda: _start(cfg, s, go, q, x),
+                                  lambda: (s.phase, s.q0, s.lms))
+    return s._replace(phase=phase, q0=q0, lms=lms)
+
+
+def _start(cfg: ReachConfig, s: _State, go, q, x):
+    """(phase, q0, lms) after a movement: the next target's setup from the
+    commanded q and measured x where go, else as they are."""
+    a = cfg.arm_model()
+    T = cfg.n_targets
+    ph_n, q0_n, lms_n = _setup(cfg, a, s.model, q, x, s.targets[jnp.minimum(s.t, T - 1)])
+    sel = lambda new, old: jnp.where(go, new, old)  # noqa: E731
+    return (sel(ph_n, s.phase).astype(jnp.int32), sel(q0_n, s.q0),
+            jax.tree.map(sel, lms_n, s.lms))
+
+
+def _move(cfg: ReachConfig, s: _State):
+    """The movement part of `_step`: returns (state, go, q, x) with go true
+    where a target is done (or the initial set ends) and the next one needs
+    `_start`; phase, q0 and lms are as if go were false."""
     a = cfg.arm_model()
     n = _n_joints(a)
     T = cfg.n_targets
@@ -525,19 +547,17 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     # The next target (target 0 after the initial set) starts from here.
     t_next = jnp.where(done, t + 1, t)
     go = done | last_pre
-    ph_n, q0_n, lms_n = _setup(cfg, a, model, q, x, s.targets[jnp.minimum(t_next, T - 1)])
-    sel = lambda new, old: jnp.where(go, new, old)
     phase = jnp.where(is_pre, _PRE, phase)
-    return s._replace(
+    s = s._replace(
         t=t_next.astype(jnp.int32),
-        phase=sel(ph_n, phase).astype(jnp.int32),
+        phase=phase.astype(jnp.int32),
         pre=jnp.where(is_pre, s.pre + 1, s.pre).astype(jnp.int32),
-        q0=sel(q0_n, s.q0),
-        lms=jax.tree.map(sel, lms_n, lms),
+        lms=lms,
         J=J, probes=probes,
         fd_done=jnp.where(go, False, fd_done),
         moves_t=jnp.where(go, 0, moves_t).astype(jnp.int32),
         m=jnp.where(is_pre, s.m, s.m + 1).astype(jnp.int32), n_upd=n_upd, model=model, **out)
+    return s, go, q, x
 
 
 def _result(cfg: ReachConfig, s: _State) -> ReachResult:
@@ -599,7 +619,16 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
     T = cfg.n_targets
     lanes = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, None)), in_axes=(None, 0))
     s = lanes(functools.partial(_init, cfg))(keys, sigmas)
-    step = jax.vmap(jax.vmap(functools.partial(_step, cfg)))
+    both = lambda f: jax.vmap(jax.vmap(functools.partial(f, cfg)))  # noqa: E731
+    move, start = both(_move), both(_start)
+
+    def step(s):
+        # The setup of next targets (the costly ascent) runs only in the
+        # movements where some lane finished a target.
+        s, go, q, x = move(s)
+        phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
+                                      lambda: (s.phase, s.q0, s.lms))
+        return s._replace(phase=phase, q0=q0, lms=lms)
 
     def body(c):
         s, last = c

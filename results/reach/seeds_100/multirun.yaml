@@ -113,7 +113,8 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra: []
-    task: []
+    task:
+    - progress=false
   job:
     name: app
     chdir: null
@@ -242,5 +243,5 @@ jax:
   preallocate: null
   x64: false
 sweep_name: seeds_100
-progress: true
+progress: false
 resume: true

@@ -1,1 +1,2 @@
 - method=integrated
+- progress=False

@@ -67,5 +67,5 @@ jax:
   preallocate: null
   x64: false
 sweep_name: seeds_100
-progress: true
+progress: false
 resume: true

@@ -115,6 +115,7 @@ hydra:
     hydra: []
     task:
     - method=integrated_model
+    - progress=False
   job:
     name: app
     chdir: null

@@ -1,1 +1,2 @@
 - method=integrated_model
+- progress=False

@@ -1,1 +1,2 @@
 - method=lm
+- progress=False

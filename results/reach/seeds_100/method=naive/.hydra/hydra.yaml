@@ -115,6 +115,7 @@ hydra:
     hydra: []
     task:
     - method=naive
+    - progress=False
   job:
     name: app
     chdir: null

@@ -1,1 +1,2 @@
 - method=naive
+- progress=False

@@ -613,7 +613,7 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
 
     The loop runs while any lane has targets left. A finished lane keeps
     stepping (lanes of a vmap do the same work anyway) but records nothing
-    more (see _step), so no select over the whole state is needed; one
+    more (see _move), so no select over the whole state is needed; one
     progress report covers all lanes.
     """
     T = cfg.n_targets

@@ -85,6 +85,10 @@ def main():
         f"date {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         "",
     ]
+    # The file begins with its title, or with what it held (--append).
+    path = out_path(args, plat)
+    old = open(path).read().rstrip("\n") if (args.append and os.path.exists(path)) else ""
+    head.insert(0, (old or "# LWPR update throughput (benchmarks/lwpr_throughput.py)") + "\n")
     rows = []
 
     fit = jax.jit(lwpr.fit, static_argnums=0)
@@ -148,6 +152,11 @@ def main():
     print(write(args, plat, head, rows, final=True))
 
 
+def out_path(args, plat):
+    os.makedirs(args.out, exist_ok=True)
+    return os.path.join(args.out, f"lwpr_throughput_{plat}.md")
+
+
 def write(args, plat, head, rows, final=False):
     """Write the table so far (after every row, so a cut-off run keeps its rows)."""
     table = [
@@ -158,13 +167,9 @@ def write(args, plat, head, rows, final=False):
     for (name, part, B, T, nrf, dt, ups, us) in rows:
         table.append(f"| {name} | {part} | {B} | {T} | {nrf} | {dt:.3f} | {ups:,.0f} | {us:.1f} |")
     text = "\n".join(head + table) + "\n"
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"lwpr_throughput_{plat}.md")
-    if not hasattr(write, "prefix"):
-        old = open(path).read() if (args.append and os.path.exists(path)) else ""
-        write.prefix = (old + "\n") if old else "# LWPR update throughput (benchmarks/lwpr_throughput.py)\n\n"
+    path = out_path(args, plat)
     with open(path, "w") as f:
-        f.write(write.prefix + text)
+        f.write(text)
     return (text + f"\nwrote {path}") if final else path
 
 

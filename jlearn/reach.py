@@ -430,8 +430,15 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     update and the target setup. The setup of the next target (`_start`, with
     the integrated method's ascent) runs only when a target is done.
     """
-    s, go, q, x = _move(cfg, s)
-    phase, q0, lms = jax.lax.cond(go, lambda: _start(cfg, s, go, q, x),
+    return _move_then_start(functools.partial(_move, cfg), functools.partial(_start, cfg), s)
+
+
+def _move_then_start(move, start, s):
+    """move(s), then start(...) only if some lane finished a target: the
+    setup (with the integrated method's ascent) is skipped in the other
+    movements. For one run or for batched lanes (move and start vmapped)."""
+    s, go, q, x = move(s)
+    phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
                                   lambda: (s.phase, s.q0, s.lms))
     return s._replace(phase=phase, q0=q0, lms=lms)
 
@@ -620,15 +627,7 @@ def _batch(cfg: ReachConfig, with_progress: bool, keys, sigmas) -> ReachResult:
     lanes = lambda f: jax.vmap(jax.vmap(f, in_axes=(0, None)), in_axes=(None, 0))
     s = lanes(functools.partial(_init, cfg))(keys, sigmas)
     both = lambda f: jax.vmap(jax.vmap(functools.partial(f, cfg)))  # noqa: E731
-    move, start = both(_move), both(_start)
-
-    def step(s):
-        # The setup of next targets (the costly ascent) runs only in the
-        # movements where some lane finished a target.
-        s, go, q, x = move(s)
-        phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
-                                      lambda: (s.phase, s.q0, s.lms))
-        return s._replace(phase=phase, q0=q0, lms=lms)
+    step = functools.partial(_move_then_start, both(_move), both(_start))
 
     def body(c):
         s, last = c

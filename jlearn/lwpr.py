@@ -15,13 +15,16 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
 time) and learns in those only; ``fit`` carries the slots packed into two
-arrays (`_pack`).
+arrays (`_pack`). Update, predict and Jacobian compute only as many
+projection columns as the RFs use (`_width_switch`: a few compiled widths,
+one branch taken per call), so spare ``max_proj`` capacity costs nothing.
 
 All functions handle ONE model; batch with ``jax.vmap`` over states.
 
 Choices where the doc leaves room or the reference is inconsistent:
-- pruning removes the RF with the larger trace(D) (the doc's rule; the C
-  library's code removes the other one);
+- pruning removes the RF with the larger trace(D) (the doc's rule;
+  ``prune_rule="wider"`` removes the other one, as the C library's code
+  does, which its own 25-D demo runs);
 - step 3f also ages a projection added in step 3e (as the C library does);
 - the bisquare kernel is (1 - q/4)^2 for q < 4 (the C library; the doc's
   table says q < 2, which makes w discontinuous);
@@ -61,6 +64,7 @@ __all__ = [
 W_UPDATE = 0.001  # an RF takes part in an update only if w > this
 TEMPLATE_FRAC = 0.1  # a new RF copies its neighbour if w_max > 0.1 w_gen
 KERNELS = ("gaussian", "bisquare")
+PRUNE_RULES = ("narrower", "wider")  # the RF that pruning removes
 
 
 # --------------------------------------------------------------------------
@@ -90,7 +94,14 @@ class LWPRConfig:
     ``learn_chunk``: the participating RFs of a sample are gathered and
     learned this many slots at a time (as many rounds as needed, so the
     result is the same), instead of computing every one of the ``max_rfs``
-    slots; 0 computes every slot.
+    slots; 0 computes every slot. ``proj_buckets``: how many projection
+    widths (from the smallest useful one up to max_proj, geometric) the
+    kernels are compiled for; each call computes only the smallest width
+    that covers the projections in use (1: always all max_proj columns;
+    more buckets, closer fit, longer compile). ``prune_rule``: which of the
+    two most active RFs pruning removes: "narrower" (the larger trace(D);
+    the doc, the reference's documentation and MATLAB code) or "wider" (the
+    smaller trace(D); the reference's C code).
     ``init_D``/``init_alpha`` accept a scalar, a vector (diagonal) or a
     matrix; ``norm_in``/``norm_out`` a scalar or a vector.
     """
@@ -116,7 +127,9 @@ class LWPRConfig:
     add_threshold: float = 0.5
     kernel: str = "gaussian"
     max_proj: int | None = None
-    learn_chunk: int = 16
+    learn_chunk: int = 12
+    proj_buckets: int = 4
+    prune_rule: str = "narrower"
 
     def __post_init__(self):
         def bad(field, value, why):
@@ -133,6 +146,10 @@ class LWPRConfig:
         if isinstance(lc, bool) or not isinstance(lc, (int, np.integer)) or lc < 0:
             bad("learn_chunk", lc, "must be an int >= 0")
         object.__setattr__(self, "learn_chunk", int(lc))
+        pb = self.proj_buckets
+        if isinstance(pb, bool) or not isinstance(pb, (int, np.integer)) or pb < 1:
+            bad("proj_buckets", pb, "must be an int >= 1")
+        object.__setattr__(self, "proj_buckets", int(pb))
         n = self.n_in
         for f in ("diag_only", "update_D", "meta"):
             v = getattr(self, f)
@@ -141,6 +158,8 @@ class LWPRConfig:
             object.__setattr__(self, f, bool(v))
         if self.kernel not in KERNELS:
             bad("kernel", self.kernel, f"must be one of {KERNELS}")
+        if self.prune_rule not in PRUNE_RULES:
+            bad("prune_rule", self.prune_rule, f"must be one of {PRUNE_RULES}")
         mp = self.max_proj
         if mp is not None:
             if isinstance(mp, bool) or not isinstance(mp, (int, np.integer)):
@@ -475,8 +494,8 @@ def _forget(x, omega):
     return x - omega * x
 
 
-def _unroll(cfg):
-    return True if cfg.n_proj <= 8 else 1
+def _unroll(R):
+    return True if R <= 8 else 1
 
 
 def _project(cfg, U, P, z, rmask):
@@ -501,7 +520,7 @@ def _project(cfg, U, P, z, rmask):
 
     _, (s, xres) = jax.lax.scan(
         step, z, (jnp.swapaxes(U, 0, 1), jnp.swapaxes(P, 0, 1), rmask.T),
-        unroll=_unroll(cfg),
+        unroll=_unroll(R),
     )
     return s.T, jnp.swapaxes(xres, 0, 1)
 
@@ -517,6 +536,67 @@ def _n_eff(cfg, rf):
     """R' = R if n_data_R > 2N else R - 1 (doc, step 3b)."""
     nd_R = _pick(rf.n_data, rf.n_reg - 1)
     return jnp.where(nd_R > 2 * cfg.n_in, rf.n_reg, rf.n_reg - 1)
+
+
+# Projection widths: the columns past every RF's n_reg hold nothing that an
+# update, prediction or Jacobian reads or changes, so the kernels run on the
+# first k columns only, for the smallest compiled k that covers the RFs in
+# use. Results equal those on all columns (the sums over columns add the
+# same terms in the same order).
+
+_PROJ_VEC = ("U", "P", "SXresYres", "SSXres")  # (..., R, N)
+_PROJ_SCAL = ("SSs2", "SSYres", "beta", "H", "rr", "sum_w", "sum_e_cv2", "n_data", "omega", "s")
+
+
+def _widths(cfg: LWPRConfig) -> tuple:
+    """Compiled projection widths, ascending, the last n_proj: proj_buckets
+    geometric steps from init_n_reg + 1 (a fresh RF and the column it may add)."""
+    R, nb = cfg.n_proj, cfg.proj_buckets
+    lo = min(R, cfg.init_n_reg + 1)
+    if nb <= 1 or lo >= R:
+        return (R,)
+    return tuple(sorted({int(round(lo * (R / lo) ** (i / (nb - 1)))) for i in range(nb)}))
+
+
+def _cols(rf: RFState, k: int) -> RFState:
+    """The first k projection columns of every slot (any leading axes)."""
+    return rf._replace(**{f: getattr(rf, f)[..., :k, :] for f in _PROJ_VEC},
+                       **{f: getattr(rf, f)[..., :k] for f in _PROJ_SCAL})
+
+
+def _uncols(full: RFState, sub: RFState) -> RFState:
+    """full with its first k columns (k: sub's width) and other fields from sub."""
+    k = sub.U.shape[-2]
+    return sub._replace(**{f: getattr(full, f).at[..., :k, :].set(getattr(sub, f))
+                           for f in _PROJ_VEC},
+                        **{f: getattr(full, f).at[..., :k].set(getattr(sub, f))
+                           for f in _PROJ_SCAL})
+
+
+@jax.custom_batching.custom_vmap
+def _lanes_max(i):
+    """i; under vmap the max over the lanes, unbatched, so that a
+    `lax.switch` on it stays one branch for all lanes (a batched index would
+    run every branch)."""
+    return i
+
+
+@_lanes_max.def_vmap
+def _lanes_max_rule(axis_size, in_batched, i):
+    del axis_size
+    # The max goes through _lanes_max again, so that an enclosing vmap
+    # takes the max over its lanes too.
+    return (_lanes_max(jnp.max(i, axis=0)) if in_batched[0] else i), False
+
+
+def _width_switch(cfg: LWPRConfig, need, fn, *args):
+    """fn(k, *args) for the smallest width k of `_widths` with k >= need
+    (traced int; the largest width if none), through `lax.switch`."""
+    ws = _widths(cfg)
+    if len(ws) == 1:
+        return fn(ws[0], *args)
+    idx = jnp.minimum(jnp.searchsorted(jnp.asarray(ws), need), len(ws) - 1)
+    return jax.lax.switch(_lanes_max(idx), [functools.partial(fn, k) for k in ws], *args)
 
 
 # --------------------------------------------------------------------------
@@ -621,6 +701,22 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
 
 
 def _learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, keep=True):
+    """`_learn_cols` on the projection columns the participating RFs use
+    (n_reg + 1: room for an added one), through `_width_switch`."""
+    R = cfg.n_proj
+    need = jnp.max(jnp.where(part, rf.n_reg, 0)) + 1
+
+    def at(k, rf, blank, w, part, dx):
+        if k == R:
+            return _learn_cols(cfg, rf, blank, w, part, dx, xn, yn, keep)
+        sub, num, den, povf = _learn_cols(dataclasses.replace(cfg, max_proj=k), _cols(rf, k),
+                                          _cols(blank, k), w, part, dx, xn, yn, keep)
+        return _uncols(rf, sub), num, den, povf
+
+    return _width_switch(cfg, need, at, rf, blank, w, part, dx)
+
+
+def _learn_cols(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, keep=True):
     """Step 3 of the update (doc, steps 3a-3f) for the slots of `rf` (leading
     axis: any number of slots) with activations w and participation mask part.
 
@@ -930,8 +1026,10 @@ def _update_sub(cfg: LWPRConfig, store, blank: RFState, xn, yn, finite):
     )
     store = _set_row(store, slot, fresh, do_add)
     prune = (~need) & (w2 > cfg.w_prune) & finite
-    # Remove the narrower of the two (larger trace(D)), as the doc chooses.
-    victim = jnp.where(_trace(cfg, two.D[0]) > _trace(cfg, two.D[1]), i1, i2)
+    # Remove the narrower of the two (larger trace(D)), as the doc chooses,
+    # or the wider one (prune_rule="wider").
+    t1, t2 = _trace(cfg, two.D[0]), _trace(cfg, two.D[1])
+    victim = jnp.where(t1 > t2 if cfg.prune_rule == "narrower" else t1 < t2, i1, i2)
     store = _deactivate(store, prune & (ks == victim))
     return store, num, den, overflow, proj_overflow, prune.astype(jnp.int32)
 
@@ -1004,7 +1102,13 @@ def _local_sub(cfg, rf, xn, cutoff):
     w = _kernel(cfg, q)
     mask = rf.active & rf.trustworthy & (w > cutoff)
     rmask = rs[None, :] < rf.n_reg[:, None]
-    s, _ = _project(cfg, rf.U, rf.P, xn[None, :] - rf.x0, rmask)
+
+    def proj(k, U, P, z, rmask):
+        s, _ = _project(cfg, U[:, :k], P[:, :k], z, rmask[:, :k])
+        return jnp.pad(s, ((0, 0), (0, R - k)))
+
+    need = jnp.max(jnp.where(mask, rf.n_reg, 0))
+    s = _width_switch(cfg, need, proj, rf.U, rf.P, xn[None, :] - rf.x0, rmask)
     n_eff = _n_eff(cfg, rf)
     emask = rs[None, :] < n_eff[:, None]
     yloc = rf.beta0 + _rsum(jnp.where(emask, rf.beta * s, 0.0))
@@ -1053,7 +1157,7 @@ def _slope(cfg, rf, emask):
     g0 = jnp.zeros(rf.c.shape, rf.c.dtype)
     g, _ = jax.lax.scan(
         step, g0, (jnp.swapaxes(rf.U, 0, 1), jnp.swapaxes(rf.P, 0, 1), beta.T),
-        reverse=True, unroll=_unroll(cfg))
+        reverse=True, unroll=_unroll(rf.U.shape[-2]))
     return g
 
 
@@ -1068,7 +1172,9 @@ def _jacobian_sub(cfg, rf, xn, cutoff):
     dwdq, _ = _kernel_derivs(cfg, _kernel(cfg, q))
     Ddx = rf.D * dx if cfg.diag_only else _matvec(rf.D, dx)
     dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
-    slope = _slope(cfg, rf, emask)
+    need = jnp.max(jnp.where(mask, n_eff, 0))
+    slope = _width_switch(cfg, need, lambda k, rf, emask: _slope(cfg, _cols(rf, k), emask[:, :k]),
+                          rf, emask)
     num = jnp.sum(jnp.where(mask, yloc, 0.0)[:, None] * dwdx + wm[:, None] * jnp.where(mask[:, None], slope, 0.0),
                   axis=0)
     dy = jnp.where(any_, (num - y * jnp.sum(dwdx, axis=0)) / sw_safe, 0.0)

@@ -73,7 +73,7 @@ class RefLWPR:
                  meta_rate=250.0, penalty=1e-6, w_gen=0.1, w_prune=1.0,
                  init_lambda=0.999, final_lambda=0.99999, tau_lambda=0.9999,
                  init_S2=1e-10, add_threshold=0.5, kernel="gaussian", max_proj=None,
-                 max_rfs=None):
+                 max_rfs=None, prune_rule="narrower"):
         n = self.n = n_in
         self.n_out = n_out
         self.norm_in = np.ones(n) * np.asarray(norm_in, float)
@@ -96,6 +96,7 @@ class RefLWPR:
         self.init_S2, self.add_threshold, self.kernel = init_S2, add_threshold, kernel
         self.max_proj = n if max_proj is None else max_proj
         self.max_rfs = max_rfs  # None: unbounded lists
+        self.prune_rule = prune_rule
         self.subs = [[] for _ in range(n_out)]
         self.n_overflow = [0] * n_out
         self.n_proj_overflow = [0] * n_out
@@ -182,7 +183,10 @@ class RefLWPR:
             if self.diag_only:
                 ta = sum(a.D[i, i] for i in range(n))
                 tb = sum(b.D[i, i] for i in range(n))
-            victim = i_max if ta > tb else i_sec
+            if self.prune_rule == "narrower":  # the larger trace(D) goes
+                victim = i_max if ta > tb else i_sec
+            else:  # the smaller trace(D) goes
+                victim = i_max if ta < tb else i_sec
             rfs.pop(victim)
             self.n_pruned[o] += 1
         return num / den if den > 0 else 0.0

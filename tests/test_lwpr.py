@@ -101,8 +101,10 @@ def _case(name):
         X, Y = ds.cross_2d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2))
         ep = 2
-    elif name == "cross_diag_meta_bisquare_prune":
+    elif name in ("cross_diag_meta_bisquare_prune", "cross_prune_wider"):
         kw = dict(CROSS_DIAG, meta=True, kernel="bisquare", init_D=20.0, w_prune=0.5)
+        if name == "cross_prune_wider":
+            kw = dict(kw, prune_rule="wider")
         X, Y = ds.cross_2d(rng, HALF)
         Xt = rng.uniform(-1, 1, (40, 2))
         ep = 2
@@ -145,7 +147,8 @@ def _run_case(name, max_rfs=64):
     return cfg, ref, ref_pred, st, np.asarray(pred), Xt
 
 
-REF_CASES = ["1d", "cross_full_meta", "cross_diag_meta_bisquare_prune", "map3_norm", "25d",
+REF_CASES = ["1d", "cross_full_meta", "cross_diag_meta_bisquare_prune", "cross_prune_wider",
+             "map3_norm", "25d",
              "4d_proj", "4d_proj_cap"]
 
 
@@ -177,7 +180,10 @@ def test_matches_reference(name):
 
 def test_cases_exercise_their_features():
     """The reference cases reach pruning, projection adding and its cap."""
-    assert int(_run_case("cross_diag_meta_bisquare_prune")[3].n_pruned[0]) > 0
+    narrower = _run_case("cross_diag_meta_bisquare_prune")[3]
+    wider = _run_case("cross_prune_wider")[3]
+    assert int(narrower.n_pruned[0]) > 0 and int(wider.n_pruned[0]) > 0
+    assert _tree_rel(narrower.rfs, wider.rfs) > 1e-3  # the rules remove other RFs
     st = _run_case("4d_proj")[3]
     assert int(jnp.max(jnp.where(st.rfs.active, st.rfs.n_reg, 0))) == 3
     assert int(st.n_proj_overflow[0]) == 0
@@ -261,20 +267,37 @@ def test_cross_diag_figure():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "the doc's pruning rule (remove the RF with the larger trace(D)) over-prunes the 25-D "
-    "demo: nMSE 0.09-0.39 with 80-190 RFs pruned over seeds 0-3; the C library's "
-    "opposite rule gave 0.057-0.087. Open question for the doc."))
-def test_25d_figure():
-    rng = np.random.default_rng(0)
-    X, Y, A = ds.cross_25d(rng)
-    Xs, Ys = ds.epochs(rng, X, Y, 25)
-    cfg = lwpr.LWPRConfig(max_rfs=96, **D25)
-    st = fit_j(cfg, lwpr.init(cfg), Xs, Ys)
+@pytest.mark.parametrize("prune_rule", [
+    pytest.param("narrower", marks=pytest.mark.xfail(strict=True, reason=(
+        "the doc's pruning rule (remove the RF with the larger trace(D)) over-prunes the "
+        "25-D demo: nMSE 0.089-0.39 with 80-190 RFs pruned over seeds 0-3; the doc's figure "
+        "comes from the reference's C code, whose rule is prune_rule='wider'"))),
+    "wider",
+])
+def test_25d_figure(prune_rule):
+    """The doc's 25-D demo (25 epochs) over seeds 0-3, one vmapped fit: about
+    40 RFs, a few pruned, nMSE <= 0.07 (median over the seeds; the
+    reference's figure is 0.044; seeds and sample orders spread it over
+    0.03-0.12)."""
+    rngs = [np.random.default_rng(seed) for seed in range(4)]
+    data = [ds.cross_25d(rng) for rng in rngs]
+    streams = [ds.epochs(rng, X, Y, 25) for rng, (X, Y, _) in zip(rngs, data)]
+    XB, YB = (jnp.asarray(np.stack(t)) for t in zip(*streams))
     G, T = ds.cross_grid()
-    nm = ds.nmse(probe_j(cfg, st, jnp.asarray(G @ A.T))[0], T)[0]
-    assert nm <= 0.07, nm
-    assert int(st.n_overflow[0]) == 0
+    GB = jnp.asarray(np.stack([G @ A.T for _, _, A in data]))
+    cfg = lwpr.LWPRConfig(max_rfs=96, prune_rule=prune_rule, **D25)
+
+    def one(X, Y, Gs):
+        st = lwpr.fit(cfg, lwpr.init(cfg), X, Y)
+        return st, jax.vmap(lambda x: lwpr.predict(cfg, st, x)[0])(Gs)
+
+    st, P = jax.jit(jax.vmap(one))(XB, YB, GB)
+    nm = np.array([ds.nmse(P[i], T)[0] for i in range(4)])
+    n_rfs, n_pruned = np.asarray(st.rfs.active.sum(axis=(1, 2))), np.asarray(st.n_pruned[:, 0])
+    assert np.all(np.asarray(st.n_overflow) == 0)
+    assert np.median(nm) <= 0.07, nm
+    assert 30 <= np.median(n_rfs) <= 50, n_rfs
+    assert np.median(n_pruned) <= 20, n_pruned
 
 
 @pytest.mark.slow
@@ -396,6 +419,46 @@ def test_learn_chunk_equals_every_slot(name):
         assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), si) < 1e-9
 
 
+def _growing_8d():
+    """An 8-D stream on which PLS adds a projection every ~100 samples (short
+    forgetting, a lax add test), so the RFs pass through every width."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (600, 8)) * 0.7 ** np.arange(8)
+    Y = (X.sum(axis=1) + 0.001 * rng.standard_normal(600))[:, None]
+    kw = dict(n_in=8, init_D=0.1, init_alpha=50.0, add_threshold=5.0, init_lambda=0.95,
+              final_lambda=0.95, tau_lambda=0.0)
+    return kw, X, Y, X[:20]
+
+
+def test_proj_widths_equal_all_columns():
+    """Computing only the projection columns in use (the default proj_buckets)
+    gives the models, predictions and Jacobians that computing all max_proj
+    columns gives, while the RFs grow through every width; vmapped over two
+    models whose widths differ (the lanes share the widest)."""
+    kw, X, Y, Xt = _growing_8d()
+    # Model 0 learns the whole stream, model 1 (fewer projections) 100 samples.
+    XB = jnp.stack([X, jnp.concatenate([X[:100], jnp.full_like(X[100:], jnp.nan)])])
+    YB = jnp.stack([Y, Y])
+
+    def run(cfg):
+        def one(X, Y):
+            st = lwpr.fit(cfg, lwpr.init(cfg), X, Y)
+            ys = jax.vmap(lambda x: (lwpr.predict(cfg, st, x), lwpr.jacobian(cfg, st, x)))(Xt)
+            return st, ys
+
+        return jax.jit(jax.vmap(one))(XB, YB)
+
+    full = lwpr.LWPRConfig(max_rfs=8, proj_buckets=1, **kw)
+    cfg = dataclasses.replace(full, proj_buckets=4)
+    assert lwpr._widths(cfg) == (3, 4, 6, 8) and lwpr._widths(full) == (8,)
+    sf, of = run(full)
+    sc, oc = run(cfg)
+    assert _tree_rel(sc, sf) < 1e-12
+    for a, b in zip(jax.tree_util.tree_leaves(oc), jax.tree_util.tree_leaves(of)):
+        assert rel(a, b) < 1e-12
+    assert int(jnp.max(sf.rfs.n_reg[1])) < int(jnp.max(sf.rfs.n_reg[0])) == 8
+
+
 # ---------------------------------------------------------------------------
 # Robustness: bad configs, NaN samples, capacity, masking, persistence
 # ---------------------------------------------------------------------------
@@ -425,6 +488,9 @@ BAD = [
     (dict(n_in=2, meta="yes"), "meta"),
     (dict(n_in=2, learn_chunk=-1), "learn_chunk"),
     (dict(n_in=2, learn_chunk=2.5), "learn_chunk"),
+    (dict(n_in=2, proj_buckets=0), "proj_buckets"),
+    (dict(n_in=2, prune_rule="larger"), "prune_rule"),
+    (dict(n_in=2, proj_buckets=True), "proj_buckets"),
 ]
 
 

@@ -78,19 +78,21 @@ def timed(fn, repeats):
 
 def setup(k: int, max_rfs):
     """World, a PCA basis from 300 teacher frames and an LWPR model trained on
-    them (its RFs set the cost of an update: the RFs that take part in it are
-    learned, `learn_chunk` slots at a time)."""
+    them, the target being the car's heading change per frame (the steering
+    it executed), so that its RFs take part in updates and grow projections
+    as the scenario's do; they set the cost of an update."""
     kw = {} if max_rfs is None else {"max_rfs": max_rfs}
     cfg = DriveConfig(pca_dim=k, phases=(Phase("bench", laps=1.0, demo_corners=1000),), chunk=30,
                       pca_laps=0.5, **kw)
     worlds = scenario.make_worlds(cfg)
     w = worlds["bench"]
     c0 = car.from_pose(track.pose_at(w.trk, 0.0))
-    G, _ = scenario._teacher_scan_jit(cfg, 300, w, c0, scenario.teacher.init(cfg.teacher),
+    G, P = scenario._teacher_scan_jit(cfg, 300, w, c0, scenario.teacher.init(cfg.teacher),
                                       jax.random.PRNGKey(0))
     per, lcfg, _ = scenario.fit_perception(cfg, G)
     Z = jax.vmap(lambda g: pca.project(per.pca, g))(G)
-    ls = lwpr.fit(lcfg, lwpr.init(lcfg), Z, jnp.zeros((Z.shape[0], 1)))
+    dyaw = jnp.angle(jnp.exp(1j * jnp.diff(P[:, 2])))
+    ls = lwpr.fit(lcfg, lwpr.init(lcfg), Z[:-1], dyaw[:, None] / jnp.max(jnp.abs(dyaw)))
     return cfg, lcfg, w, per, ls
 
 
@@ -130,9 +132,14 @@ def main(a):
     dev = jax.devices()[0]
     total_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     max_gb = a.max_gb if a.max_gb is not None else (0.6 * total_gb if platform_name == "cpu" else 1e9)
-    rows, comp_rows, notes = [], [], []
+    rows, comp_rows, notes, models = [], [], [], []
     for k in a.pca:
         cfg, lcfg, w, per, ls = setup(k, a.max_rfs)
+        act = np.asarray(ls.rfs.active)
+        used = np.bincount(np.asarray(ls.rfs.n_reg)[act])
+        models.append(f"- LWPR model of the PCA-{k} rows: {int(act.sum())} RFs, projections in "
+                      "use: " + ", ".join(f"{c} RFs with {r}" for r, c in enumerate(used) if c)
+                      + f"; compiled widths {lwpr._widths(lcfg)}")
         state_gb = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(ls)) / 2**30
         if 1 in a.cars:
             for name, (wm, cm) in components(cfg, lcfg, w, per, ls, a.repeats).items():
@@ -181,10 +188,12 @@ def main(a):
         f"{lcfg.max_rfs}, max_proj {lcfg.max_proj}, diag_only",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
         f"load average at end: {load}",
+        *models,
         "",
         "One frame = `scenario.frame` (render + Gist + PCA + LWPR predict, + LWPR update "
         "when manual, + teacher, operator, car step) inside the scenario's jitted scan. "
-        "An LWPR update costs in proportion to the RFs that take part in it. Wall: elapsed; CPU: "
+        "An LWPR update costs in proportion to the RFs that take part in it and the "
+        "projection columns they use. Wall: elapsed; CPU: "
         "process CPU time (all threads), the cost on a core of its own when the machine "
         "is shared.", "",
         "| PCA dims | cars | frame kind | frames per call | wall ms/frame (median) | "

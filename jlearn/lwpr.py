@@ -127,7 +127,7 @@ class LWPRConfig:
     add_threshold: float = 0.5
     kernel: str = "gaussian"
     max_proj: int | None = None
-    learn_chunk: int = 12
+    learn_chunk: int = 16
     proj_buckets: int = 4
     prune_rule: str = "narrower"
 

@@ -541,8 +541,9 @@ def _n_eff(cfg, rf):
 # Projection widths: the columns past every RF's n_reg hold nothing that an
 # update, prediction or Jacobian reads or changes, so the kernels run on the
 # first k columns only, for the smallest compiled k that covers the RFs in
-# use. Results equal those on all columns (the sums over columns add the
-# same terms in the same order).
+# use. Results equal those on all columns: the sums over columns add the
+# same terms in the same order (for max_proj > 8, whose sums over all columns
+# are reduction kernels, up to rounding).
 
 _PROJ_VEC = ("U", "P", "SXresYres", "SSXres")  # (..., R, N)
 _PROJ_SCAL = ("SSs2", "SSYres", "beta", "H", "rr", "sum_w", "sum_e_cv2", "n_data", "omega", "s")

@@ -443,7 +443,8 @@ def test_proj_widths_equal_all_columns():
     def run(cfg):
         def one(X, Y):
             st = lwpr.fit(cfg, lwpr.init(cfg), X, Y)
-            ys = jax.vmap(lambda x: (lwpr.predict(cfg, st, x), lwpr.jacobian(cfg, st, x)))(Xt)
+            ys = jax.vmap(lambda x: (lwpr.predict(cfg, st, x), lwpr.jacobian(cfg, st, x),
+                                     jax.jacfwd(lambda v: lwpr.predict(cfg, st, v)[0])(x)))(Xt)
             return st, ys
 
         return jax.jit(jax.vmap(one))(XB, YB)
@@ -457,6 +458,9 @@ def test_proj_widths_equal_all_columns():
     for a, b in zip(jax.tree_util.tree_leaves(oc), jax.tree_util.tree_leaves(of)):
         assert rel(a, b) < 1e-12
     assert int(jnp.max(sf.rfs.n_reg[1])) < int(jnp.max(sf.rfs.n_reg[0])) == 8
+    # predict stays differentiable through the width switch: autodiff = analytic Jacobian.
+    J, J_ad = oc[1][1], oc[2]
+    assert J.shape == J_ad.shape and rel(J_ad, J) < 1e-9
 
 
 # ---------------------------------------------------------------------------

@@ -14,7 +14,7 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 (the reference only reads and writes their diagonals then). Masked slots and
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
-time) and learns in those only; ``fit`` carries the slots packed into two
+time, the first round sized to them) and learns in those only; ``fit`` carries the slots packed into two
 arrays (`_pack`). Update, predict and Jacobian compute only as many
 projection columns as the RFs use (`_width_switch`: a few compiled widths,
 one branch taken per call), so spare ``max_proj`` capacity costs nothing.
@@ -94,7 +94,10 @@ class LWPRConfig:
     ``learn_chunk``: the participating RFs of a sample are gathered and
     learned this many slots at a time (as many rounds as needed, so the
     result is the same), instead of computing every one of the ``max_rfs``
-    slots; 0 computes every slot. ``proj_buckets``: how many projection
+    slots; 0 computes every slot. ``chunk_buckets``: how many sizes the
+    first round is compiled for (learn_chunk halved chunk_buckets - 1 times:
+    8 and 16 by default); it takes the smallest that holds the participating
+    RFs (1: always learn_chunk). ``proj_buckets``: how many projection
     widths (from the smallest useful one up to max_proj, geometric) the
     kernels are compiled for; each call computes only the smallest width
     that covers the projections in use (1: always all max_proj columns;
@@ -128,6 +131,7 @@ class LWPRConfig:
     kernel: str = "gaussian"
     max_proj: int | None = None
     learn_chunk: int = 16
+    chunk_buckets: int = 2
     proj_buckets: int = 4
     prune_rule: str = "narrower"
 
@@ -146,10 +150,11 @@ class LWPRConfig:
         if isinstance(lc, bool) or not isinstance(lc, (int, np.integer)) or lc < 0:
             bad("learn_chunk", lc, "must be an int >= 0")
         object.__setattr__(self, "learn_chunk", int(lc))
-        pb = self.proj_buckets
-        if isinstance(pb, bool) or not isinstance(pb, (int, np.integer)) or pb < 1:
-            bad("proj_buckets", pb, "must be an int >= 1")
-        object.__setattr__(self, "proj_buckets", int(pb))
+        for f in ("chunk_buckets", "proj_buckets"):
+            v = getattr(self, f)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                bad(f, v, "must be an int >= 1")
+            object.__setattr__(self, f, int(v))
         n = self.n_in
         for f in ("diag_only", "update_D", "meta"):
             v = getattr(self, f)
@@ -943,12 +948,21 @@ def _deactivate(store, mask):
     return store._replace(ints=store.ints.at[:, 0].set(jnp.where(mask, 0, store.ints[:, 0])))
 
 
+def _chunks(cfg: LWPRConfig) -> tuple:
+    """Round sizes of `_learn_gathered`, ascending, the last learn_chunk:
+    chunk_buckets halvings of learn_chunk (at least 1 slot)."""
+    C, nb = cfg.learn_chunk, cfg.chunk_buckets
+    return tuple(sorted({max(1, -(-C // 2 ** i)) for i in range(nb)}))
+
+
 def _learn_gathered(cfg: LWPRConfig, store, blank: RFState, w, part, dx, xn, yn):
     """`_learn` on the participating slots only: they are gathered
     `learn_chunk` at a time (in slot order), learned, and scattered back, for
     as many rounds as there are participating RFs. Equal to `_learn` on all
     slots (the slots are independent in step 3); the cost follows the number
-    of participating RFs (a handful) instead of max_rfs."""
+    of participating RFs (a handful) instead of max_rfs. The first round
+    takes the smallest size of `_chunks` that holds them all (if one does),
+    through `lax.switch` (one branch per call, as `_width_switch`)."""
     K, C = cfg.max_rfs, cfg.learn_chunk
     n_part = jnp.sum(part.astype(jnp.int32))
     rank = jnp.cumsum(part.astype(jnp.int32)) - 1
@@ -957,16 +971,35 @@ def _learn_gathered(cfg: LWPRConfig, store, blank: RFState, w, part, dx, xn, yn)
     order = jnp.full((n_round * C,), K, jnp.int32).at[jnp.where(part, rank, n_round * C)].set(
         jnp.arange(K, dtype=jnp.int32), mode="drop")
 
+    def learn_rows(c, rows, idx):
+        """The first c of the gathered rows learned; the others as they were
+        (their idx are K when c < C: `_put` drops them)."""
+        head = jax.tree_util.tree_map(lambda a: a[:c], rows)
+        take = lambda a: jnp.take(a, idx[:c], axis=0, mode="clip")  # noqa: E731
+        sub, dn, dd, dp = _learn(cfg, head, blank, take(w), idx[:c] < K, take(dx), xn, yn,
+                                 keep=False)
+        if c < C:
+            sub = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[c:]]), sub, rows)
+        return sub, dn, dd, dp
+
     def one_round(i, carry):
         store, num, den, povf = carry
         idx = jax.lax.dynamic_slice(order, (i * C,), (C,))
-        take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
-        sub, dn, dd, dp = _learn(cfg, _take(blank, store, idx), blank, take(w), idx < K,
-                                 take(dx), xn, yn, keep=False)
+        sub, dn, dd, dp = learn_rows(C, _take(blank, store, idx), idx)
         return _put(store, idx, sub), num + dn, den + dd, povf + dp
 
-    zero = jnp.zeros((), w.dtype)
-    carry = one_round(0, (store, zero, zero, jnp.zeros((), jnp.int32)))
+    # The first round's gather and scatter stay outside the switch, so that
+    # XLA updates the slots in place (a scatter inside a branch copies them).
+    idx = order[:C]
+    rows = _take(blank, store, idx)
+    sizes = _chunks(cfg)
+    if len(sizes) == 1:
+        sub, num, den, povf = learn_rows(C, rows, idx)
+    else:
+        b = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), n_part), len(sizes) - 1)
+        sub, num, den, povf = jax.lax.switch(
+            _lanes_max(b), [functools.partial(learn_rows, c) for c in sizes], rows, idx)
+    carry = (_put(store, idx, sub), num, den, povf)
     return jax.lax.fori_loop(1, (n_part + C - 1) // C, one_round, carry)
 
 

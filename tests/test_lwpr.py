@@ -399,14 +399,16 @@ def test_vmap_equals_separate_runs():
 @pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm"])
 def test_learn_chunk_equals_every_slot(name):
     """Gathering the participating RFs in chunks of 1 or 3 (many rounds per
-    sample) gives the model that computing every slot gives, also under vmap
-    (where the rounds of different models differ)."""
+    sample), with a first round sized to them (chunk_buckets) or not, gives
+    the model that computing every slot gives, also under vmap (where the
+    rounds of different models differ)."""
     kw, Xs, Ys, Xt = _case(name)
     Xs, Ys = Xs[:300], Ys[:300]
     dense = lwpr.LWPRConfig(max_rfs=32, learn_chunk=0, **kw)
     sd, pd = stream_j(dense, lwpr.init(dense), Xs, Ys)
-    for chunk in (1, 3):
-        cfg = dataclasses.replace(dense, learn_chunk=chunk)
+    assert lwpr._chunks(dataclasses.replace(dense, learn_chunk=16)) == (8, 16)
+    for chunk, buckets in ((1, 1), (3, 1), (16, 3), (3, 3)):
+        cfg = dataclasses.replace(dense, learn_chunk=chunk, chunk_buckets=buckets)
         sc, pc = stream_j(cfg, lwpr.init(cfg), Xs, Ys)
         assert _tree_rel(sc, sd) < 1e-12
         assert rel(pc, pd) < 1e-12
@@ -493,6 +495,7 @@ BAD = [
     (dict(n_in=2, learn_chunk=-1), "learn_chunk"),
     (dict(n_in=2, learn_chunk=2.5), "learn_chunk"),
     (dict(n_in=2, proj_buckets=0), "proj_buckets"),
+    (dict(n_in=2, chunk_buckets=0), "chunk_buckets"),
     (dict(n_in=2, prune_rule="larger"), "prune_rule"),
     (dict(n_in=2, proj_buckets=True), "proj_buckets"),
 ]

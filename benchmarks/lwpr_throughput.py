@@ -18,6 +18,7 @@ Prints a Markdown table and writes results/bench/lwpr_throughput_<platform>.md
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -35,6 +36,8 @@ def parse():
     p.add_argument("--single", action="store_true", help="run part (a)")
     p.add_argument("--batches", default="", help="comma list of B for part (b), e.g. 1,64,1024,8192")
     p.add_argument("--steps", type=int, default=1000, help="updates per model in part (b)")
+    p.add_argument("--chunk-buckets", default="",
+                   help="comma list of LWPRConfig.chunk_buckets for part (b) (default: the config's)")
     p.add_argument("--epochs", type=int, default=20, help="epochs of the 500-point set in (a)")
     p.add_argument("--max-rfs", type=int, default=0, help="RF slots per output (0: task default)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
@@ -126,8 +129,13 @@ def main():
                 write(args, plat, head, rows)
 
     if args.batches:
-        for name in args.tasks.split(","):
+        cbs = [int(c) for c in args.chunk_buckets.split(",")] if args.chunk_buckets else [None]
+        for name, cb in [(n, c) for n in args.tasks.split(",") for c in cbs]:
             cfg, st = trained[name]
+            label = "b: vmap, trained start"
+            if cb is not None:
+                cfg = dataclasses.replace(cfg, chunk_buckets=cb)
+                label += f", chunk_buckets {cb}"
             gen = tasks[name]["data"]
 
             def make(key, n=args.steps):
@@ -143,7 +151,7 @@ def main():
                 out = run(sb, X, Y)
                 nrf = np.asarray(jnp.mean(jnp.sum(out.rfs.active, -1), axis=0))
                 nrf_s = "/".join(f"{v:.0f}" for v in nrf)
-                rows.append((name, "b: vmap, trained start", B, args.steps, nrf_s, dt,
+                rows.append((name, label, B, args.steps, nrf_s, dt,
                              B * args.steps / dt, 1e6 * dt / args.steps))
                 print(rows[-1], flush=True)
                 write(args, plat, head, rows)

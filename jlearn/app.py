@@ -12,6 +12,8 @@ at composition; `__post_init__` range-checks every value before anything imports
 import dataclasses
 import json
 import os
+import shlex
+import sys
 import time
 import typing
 from dataclasses import dataclass, field
@@ -712,7 +714,9 @@ class JLearnCallback(Callback):
         from jlearn import report
 
         out = os.path.join(root, "report")
-        command = " ".join(["jlearn"] + list(config.hydra.overrides.task))
+        # What the user typed (config dir and name included), e.g.
+        # `jlearn -cd sweeps -cn seeds_100 progress=false`.
+        command = " ".join(["jlearn"] + [shlex.quote(a) for a in sys.argv[1:]])
         try:
             report.build([root], out, last_n=config.report.last_n, n_boot=config.report.n_boot,
                          plots=config.report.plots, command=command)

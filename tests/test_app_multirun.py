@@ -78,6 +78,8 @@ def test_basic_two_job_multirun(basic):
     rep = os.path.join(d, "report")
     md = open(os.path.join(rep, "report.md")).read()
     assert "max_moves = 10" in md and "| lm [" in md and "| naive [" in md
+    # the report names the command that was run, every argument included
+    assert f"- Command: `jlearn hydra.sweep.dir={d} " in md and "jax.cache_dir=" in md
     for f in ("tp.csv", "last.csv", "box_last.png", "moves_medium.png", "lwpr_size.png"):
         assert os.path.getsize(os.path.join(rep, f)) > 0
     assert os.path.exists(os.path.join(rep, "tests.csv"))  # no integrated job: no tests

@@ -1084,9 +1084,16 @@ def _update_store(cfg: LWPRConfig, store, counters, x, y):
     xn = jnp.where(finite, x, 0.0) / norm_in
     yn = jnp.where(finite, y, 0.0) / norm_out
     blank = _blank_rf(cfg, dt)
-    store, num, den, ovf, povf, pr = jax.vmap(
-        functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0, None))(
-        store, blank, xn, yn, finite)
+    if cfg.n_out == 1:
+        # One submodel: no vmap over outputs, which would batch the rounds'
+        # loop (a select over every slot per round) for nothing.
+        out = _update_sub(cfg, jax.tree_util.tree_map(lambda a: a[0], store), blank, xn, yn[0],
+                          finite)
+        store, num, den, ovf, povf, pr = jax.tree_util.tree_map(lambda a: a[None], out)
+    else:
+        store, num, den, ovf, povf, pr = jax.vmap(
+            functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0, None))(
+            store, blank, xn, yn, finite)
     y_pred = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0) * norm_out
     n_overflow, n_proj_overflow, n_pruned, n_skipped, n_updates = counters
     ok = finite.astype(jnp.int32)

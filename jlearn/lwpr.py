@@ -14,8 +14,8 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 (the reference only reads and writes their diagonals then). Masked slots and
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
-time, the first round sized to them) and learns in those only; ``fit`` carries the slots packed into two
-arrays (`_pack`). Update, predict and Jacobian compute only as many
+time, the first round sized to them) and learns in those only; ``fit``
+carries the slots packed into two arrays (`_pack`). Update, predict and Jacobian compute only as many
 projection columns as the RFs use (`_width_switch`: a few compiled widths,
 one branch taken per call), so spare ``max_proj`` capacity costs nothing.
 

@@ -30,6 +30,19 @@ import numpy as np
 from machine import cpu_model
 
 
+# The two tasks: LWPRConfig fields and the jlearn.datasets generator.
+TASKS = {
+    "cross": dict(
+        cfg=dict(n_in=2, n_out=1, max_rfs=64, init_D=25.0, init_alpha=250.0, w_gen=0.2,
+                 diag_only=False, meta=True, meta_rate=250.0),
+        data="cross_2d"),
+    "map3": dict(
+        cfg=dict(n_in=2, n_out=3, max_rfs=128, init_D=50.0, init_alpha=50.0, w_gen=0.2,
+                 diag_only=True, meta=False),
+        data="map_2d_3d"),
+}
+
+
 def parse():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default="cross,map3", help="comma list: cross,map3")
@@ -59,16 +72,6 @@ def main():
     from jlearn import datasets as ds
     from jlearn import lwpr
 
-    tasks = {
-        "cross": dict(
-            cfg=dict(n_in=2, n_out=1, max_rfs=64, init_D=25.0, init_alpha=250.0, w_gen=0.2,
-                     diag_only=False, meta=True, meta_rate=250.0),
-            data=ds.cross_2d),
-        "map3": dict(
-            cfg=dict(n_in=2, n_out=3, max_rfs=128, init_D=50.0, init_alpha=50.0, w_gen=0.2,
-                     diag_only=True, meta=False),
-            data=ds.map_2d_3d),
-    }
     dev = jax.devices()[0]
     plat = dev.platform
     try:
@@ -107,13 +110,13 @@ def main():
 
     trained = {}
     for name in args.tasks.split(","):
-        t = tasks[name]
+        t = TASKS[name]
         kw = dict(t["cfg"])
         if args.max_rfs:
             kw["max_rfs"] = args.max_rfs
         cfg = lwpr.LWPRConfig(**kw)
         rng = np.random.default_rng(0)
-        X, Y = t["data"](rng, 500)
+        X, Y = getattr(ds, t["data"])(rng, 500)
         Xs, Ys = ds.epochs(rng, X, Y, args.epochs)
         Xs, Ys = jnp.asarray(Xs), jnp.asarray(Ys)
         st0 = lwpr.init(cfg)
@@ -136,7 +139,7 @@ def main():
             if cb is not None:
                 cfg = dataclasses.replace(cfg, chunk_buckets=cb)
                 label += f", chunk_buckets {cb}"
-            gen = tasks[name]["data"]
+            gen = getattr(ds, TASKS[name]["data"])
 
             def make(key, n=args.steps):
                 X, Y = gen(key, n)

@@ -1073,9 +1073,10 @@ def _consts(cfg):
     return (jnp.asarray(cfg.norm_in_vector(), dt), jnp.asarray(cfg.norm_out_vector(), dt))
 
 
-def _update_store(cfg: LWPRConfig, store, counters, x, y):
-    """`update` on the slots in either store (leading axes (n_out, K)) and the
-    counters (the LWPRState fields after rfs). Returns ((store, counters), y_pred)."""
+def _update_store(cfg: LWPRConfig, store, counters, x, y, squeezed=False):
+    """`update` on the slots in either store (leading axes (n_out, K), or (K,)
+    where squeezed: a one-output model) and the counters (the LWPRState
+    fields after rfs). Returns ((store, counters), y_pred)."""
     dt = _fdtype()
     x = jnp.asarray(x, dt).reshape((cfg.n_in,))
     y = jnp.asarray(y, dt).reshape((cfg.n_out,))
@@ -1087,9 +1088,11 @@ def _update_store(cfg: LWPRConfig, store, counters, x, y):
     if cfg.n_out == 1:
         # One submodel: no vmap over outputs, which would batch the rounds'
         # loop (a select over every slot per round) for nothing.
-        out = _update_sub(cfg, jax.tree_util.tree_map(lambda a: a[0], store), blank, xn, yn[0],
-                          finite)
-        store, num, den, ovf, povf, pr = jax.tree_util.tree_map(lambda a: a[None], out)
+        sub = store if squeezed else jax.tree_util.tree_map(lambda a: a[0], store)
+        store, *rest = _update_sub(cfg, sub, blank, xn, yn[0], finite)
+        num, den, ovf, povf, pr = (a[None] for a in rest)
+        if not squeezed:
+            store = jax.tree_util.tree_map(lambda a: a[None], store)
     else:
         store, num, den, ovf, povf, pr = jax.vmap(
             functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0, None))(
@@ -1118,14 +1121,20 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
     the same result as calling `update` on each sample. The scan carries the
     packed slots: two buffers per step instead of one per field."""
 
+    one = cfg.n_out == 1  # carry (K, F): a size-1 axis costs layout copies
+
     def step(carry, xy):
-        return _update_store(cfg, *carry, xy[0], xy[1])[0], None
+        return _update_store(cfg, *carry, xy[0], xy[1], squeezed=one)[0], None
 
     dt = _fdtype()
     X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))
     Y = jnp.asarray(Y, dt).reshape((-1, cfg.n_out))
-    start = (_Packed(*_pack(state.rfs, 2)), tuple(state[1:]))
-    (packed, counters), _ = jax.lax.scan(step, start, (X, Y))
+    packed = _Packed(*_pack(state.rfs, 2))
+    if one:
+        packed = _Packed(*(a[0] for a in packed))
+    (packed, counters), _ = jax.lax.scan(step, (packed, tuple(state[1:])), (X, Y))
+    if one:
+        packed = _Packed(*(a[None] for a in packed))
     return LWPRState(_unpack(_blank_rf(cfg, dt), *packed), *counters)
 
 

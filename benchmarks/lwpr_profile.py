@@ -71,11 +71,14 @@ def device_events(trace_dir):
                 # A kernel's event names the HLO instruction it runs, where known.
                 op = (e.get("args") or {}).get("hlo_op") or e["name"]
                 out.append((op, float(e.get("dur", 0.0)), threads.get((e["pid"], e["tid"]), "")))
-        elif "XLAPjRtCpuClient" in threads.get((e["pid"], e["tid"]), "") and not e["name"].startswith(_HOST_NOISE):
+        elif (("XLAPjRtCpuClient" in threads.get((e["pid"], e["tid"]), "")
+               or "XLAEigen" in threads.get((e["pid"], e["tid"]), ""))
+              and not e["name"].startswith(_HOST_NOISE)):
             out.append((e["name"], float(e.get("dur", 0.0)), ""))
     return out, bool(gpu)
 
 
+CONTAINER = "(loop or branch: its body's events are counted)"
 _HLO_LINE = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
 
 
@@ -112,6 +115,10 @@ def hlo_sources(text):
         return op.group(1).split("/")[-1] if op else ""
 
     out = {}
+    # Loops and conditionals: their events span their bodies' events.
+    for m in re.finditer(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?\s(while|conditional|call)\(",
+                         text, re.M):
+        out[m.group(1)] = CONTAINER
     for name, meta in src.items():
         try:
             desc = describe(meta)
@@ -192,13 +199,15 @@ def main():
         tot = collections.defaultdict(float)
         cnt = collections.Counter()
         for name, dur, _ in events:
+            if src.get(name) == CONTAINER:
+                continue
             tot[name] += dur
             cnt[name] += 1
         busy = sum(tot.values())
         T = args.steps
         by_src = collections.defaultdict(float)
         for name, t in tot.items():
-            by_src[src.get(name, "").split(" ")[0] or "(unmapped)"] += t
+            by_src[src.get(name, "").split(".<locals>")[0] or "(unmapped)"] += t
         start = len(lines)
         lines += [f"### B = {B}: wall {1e6 * wall / T:.1f} us per step "
                   f"({B * T / wall:,.0f} updates/s), busy {busy / T:.1f} us per step, "
@@ -209,8 +218,9 @@ def main():
             lines.append(f"| `{name[:60]}` | {cnt[name] / T:.1f} | {t / T:.2f} | "
                          f"{100 * t / max(busy, 1e-9):.1f} % | {src.get(name, '')} |")
         if not on_gpu:
-            lines += ["", "(The CPU runtime traces a loop as one thunk: the rows above are the "
-                      "program's top-level thunks, not the update's parts.)"]
+            lines += ["", "(On the CPU the thunks of parallel threads overlap, so busy can "
+                      "exceed wall, and tracing costs about 1 us per thunk: where thunks are "
+                      "tiny, as at B = 1, the shares are the tracer's.)"]
         lines += ["", "By source line: " + "; ".join(
             f"{k} {100 * v / max(busy, 1e-9):.0f} %"
             for k, v in sorted(by_src.items(), key=lambda kv: -kv[1])[:10]), ""]

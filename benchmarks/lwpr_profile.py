@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 from machine import cpu_model
 
 
@@ -150,7 +151,6 @@ def main():
         kind = type(getattr(defaults, name))
         kw[name] = val.lower() in ("1", "true") if kind is bool else kind(val)
     cfg = lwpr.LWPRConfig(**kw)
-    import numpy as np
 
     rng = np.random.default_rng(0)
     data = getattr(ds, task["data"])
@@ -183,11 +183,11 @@ def main():
         keys = jax.random.split(jax.random.PRNGKey(1), B)
         Xb, Yb = gen(keys)
         sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
-        compiled = run.lower(sb, Xb, Yb).compile()
-        src = hlo_sources(compiled.as_text())
+        hlo = run.lower(sb, Xb, Yb).compile().as_text()
+        src = hlo_sources(hlo)
         if args.hlo:
             with open(os.path.join(args.out, f"lwpr_profile_{args.task}_B{B}.hlo.txt"), "w") as f:
-                f.write(compiled.as_text())
+                f.write(hlo)
         jax.block_until_ready(run(sb, Xb, Yb))
         t0 = time.perf_counter()
         jax.block_until_ready(run(sb, Xb, Yb))

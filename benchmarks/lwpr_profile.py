@@ -50,8 +50,8 @@ _HOST_NOISE = ("ThreadpoolListener", "ThunkExecutor", "end: ")
 
 
 def device_events(trace_dir):
-    """(name, duration in us, thread) of every device event in the trace under trace_dir:
-    the events of GPU processes, or on the CPU those of XLA's client threads."""
+    """(name, duration in us) of every device event in the trace under trace_dir:
+    the CUDA streams' events, or on the CPU those of XLA's client and worker threads."""
     path = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "*.trace.json.gz")))[-1]
     with gzip.open(path) as f:
         ev = json.load(f)["traceEvents"]
@@ -67,15 +67,14 @@ def device_events(trace_dir):
     for e in ev:
         if e.get("ph") != "X":
             continue
+        th = threads.get((e["pid"], e["tid"]), "")
         if gpu:
             if e["pid"] in gpu and (not streams or (e["pid"], e["tid"]) in streams):
                 # A kernel's event names the HLO instruction it runs, where known.
                 op = (e.get("args") or {}).get("hlo_op") or e["name"]
-                out.append((op, float(e.get("dur", 0.0)), threads.get((e["pid"], e["tid"]), "")))
-        elif (("XLAPjRtCpuClient" in threads.get((e["pid"], e["tid"]), "")
-               or "XLAEigen" in threads.get((e["pid"], e["tid"]), ""))
-              and not e["name"].startswith(_HOST_NOISE)):
-            out.append((e["name"], float(e.get("dur", 0.0)), ""))
+                out.append((op, float(e.get("dur", 0.0))))
+        elif ("XLAPjRtCpuClient" in th or "XLAEigen" in th) and not e["name"].startswith(_HOST_NOISE):
+            out.append((e["name"], float(e.get("dur", 0.0))))
     return out, bool(gpu)
 
 
@@ -198,7 +197,7 @@ def main():
             events, on_gpu = device_events(d)
         tot = collections.defaultdict(float)
         cnt = collections.Counter()
-        for name, dur, _ in events:
+        for name, dur in events:
             if src.get(name) == CONTAINER:
                 continue
             tot[name] += dur

@@ -42,6 +42,9 @@ def parse():
     p.add_argument("--out", default="results/bench", help="output folder")
     p.add_argument("--hlo", action="store_true", help="also write each run's optimized HLO")
     p.add_argument("--append", action="store_true", help="append to the output file")
+    p.add_argument("--command-buffers", action="store_true",
+                   help="keep XLA's GPU command buffers (CUDA graphs), whose kernels the "
+                        "trace shows only as one event per graph")
     return p.parse_args()
 
 
@@ -131,6 +134,10 @@ def hlo_sources(text):
 
 def main():
     args = parse()
+    if not args.command_buffers:
+        # Before jax starts its backend: one event per kernel, not per graph.
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + " --xla_gpu_enable_command_buffer=").strip()
     import jax
     import jax.numpy as jnp
 
@@ -163,6 +170,8 @@ def main():
     plat = dev.platform
     cmd = " ".join(shlex.quote(a) for a in [os.path.basename(sys.executable)] + sys.argv)
     sets = ", ".join(args.set) or "task defaults"
+    if plat == "gpu" and not args.command_buffers:
+        sets += ", no command buffers"
     lines = [f"## {args.task}, {sets} ({plat}, float32)", "",
              f"- command: `{cmd}`",
              f"- device: {dev.device_kind}; CPU: {cpu_model()}; jax {jax.__version__}, "

@@ -14,7 +14,9 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 (the reference only reads and writes their diagonals then). Masked slots and
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
-time, the first round sized to them) and learns in those only; ``fit``
+time, the first round sized to them) and learns in those only; under vmap
+the batch's models gather theirs together (`_pool`), so a batch learns about
+as many slots as take part in all its models; ``fit``
 carries the slots packed into two arrays (`_pack`). Update, predict and Jacobian compute only as many
 projection columns as the RFs use (`_width_switch`: a few compiled widths,
 one branch taken per call), so spare ``max_proj`` capacity costs nothing.
@@ -94,7 +96,8 @@ class LWPRConfig:
     ``learn_chunk``: the participating RFs of a sample are gathered and
     learned this many slots at a time (as many rounds as needed, so the
     result is the same), instead of computing every one of the ``max_rfs``
-    slots; 0 computes every slot. ``chunk_buckets``: how many sizes the
+    slots; 0 computes every slot. Under vmap the B models share the rounds:
+    B * learn_chunk slots a round, from any of them. ``chunk_buckets``: how many sizes the
     first round is compiled for (learn_chunk halved chunk_buckets - 1 times:
     8 and 16 by default); it takes the smallest that holds the participating
     RFs (1: always learn_chunk). ``proj_buckets``: how many projection
@@ -955,52 +958,109 @@ def _chunks(cfg: LWPRConfig) -> tuple:
     return tuple(sorted({max(1, -(-C // 2 ** i)) for i in range(nb)}))
 
 
-def _learn_gathered(cfg: LWPRConfig, store, blank: RFState, w, part, dx, xn, yn):
-    """`_learn` on the participating slots only: they are gathered
-    `learn_chunk` at a time (in slot order), learned, and scattered back, for
-    as many rounds as there are participating RFs. Equal to `_learn` on all
-    slots (the slots are independent in step 3); the cost follows the number
-    of participating RFs (a handful) instead of max_rfs. The first round
-    takes the smallest size of `_chunks` that holds them all (if one does),
-    through `lax.switch` (one branch per call, as `_width_switch`)."""
-    K, C = cfg.max_rfs, cfg.learn_chunk
+def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
+    """`_learn` on the participating slots only, for `lanes` submodels whose
+    slots lie end to end (store, w, part, dx: leading axis lanes * max_rfs;
+    xn (lanes, n_in), yn (lanes,)). The participating slots are gathered in
+    slot order, `lanes * learn_chunk` at a time, learned, and scattered back,
+    for as many rounds as it takes. Equal to `_learn` on all slots (the slots
+    are independent in step 3); the cost follows the number of participating
+    RFs (a handful per submodel) instead of max_rfs. The first round takes
+    the smallest size of `_chunks` (times lanes) that holds them all, if one
+    does, through `lax.switch`. Returns (store, num, den, proj_overflow), the
+    last three per lane. Under vmap see `_pool`."""
+    K = cfg.max_rfs
+    N = lanes * K
+    sizes = tuple(lanes * c for c in _chunks(cfg))
+    C = sizes[-1]
+    blank = _blank_rf(cfg, _fdtype())
     n_part = jnp.sum(part.astype(jnp.int32))
     rank = jnp.cumsum(part.astype(jnp.int32)) - 1
-    n_round = -(-K // C)
-    # order[j]: slot of the j-th participating RF; K (out of range) past the end.
-    order = jnp.full((n_round * C,), K, jnp.int32).at[jnp.where(part, rank, n_round * C)].set(
-        jnp.arange(K, dtype=jnp.int32), mode="drop")
+    n_round = -(-N // C)
+    # order[j]: slot of the j-th participating RF; N (out of range) past the end.
+    order = jnp.full((n_round * C,), N, jnp.int32).at[jnp.where(part, rank, n_round * C)].set(
+        jnp.arange(N, dtype=jnp.int32), mode="drop")
+
+    def learn_one(rf, w, p, dx, x, y):
+        one = jax.tree_util.tree_map(lambda a: a[None], (rf, w, p, dx))
+        sub, dn, dd, dp = _learn(cfg, one[0], blank, *one[1:], x, y, keep=False)
+        return jax.tree_util.tree_map(lambda a: a[0], sub), dn, dd, dp
 
     def learn_rows(c, rows, idx):
-        """The first c of the gathered rows learned; the others as they were
-        (their idx are K when c < C: `_put` drops them)."""
+        """The first c of the gathered rows learned (each with its lane's
+        sample); the others as they were (their idx are N when c < C: the
+        scatters drop them). Also num, den and proj_overflow: their sums
+        (one lane) or per row (several)."""
+        i = idx[:c]
+        take = lambda a: jnp.take(a, i, axis=0, mode="clip")  # noqa: E731
         head = jax.tree_util.tree_map(lambda a: a[:c], rows)
-        take = lambda a: jnp.take(a, idx[:c], axis=0, mode="clip")  # noqa: E731
-        sub, dn, dd, dp = _learn(cfg, head, blank, take(w), idx[:c] < K, take(dx), xn, yn,
-                                 keep=False)
+        if lanes == 1:
+            sub, *contrib = _learn(cfg, head, blank, take(w), i < N, take(dx), xn[0], yn[0],
+                                   keep=False)
+        else:
+            lane = jnp.minimum(i // K, lanes - 1)
+            sub, *contrib = jax.vmap(learn_one)(head, take(w), i < N, take(dx), xn[lane],
+                                                yn[lane])
+            if c < C:
+                contrib = [jnp.concatenate([a, jnp.zeros((C - c,), a.dtype)]) for a in contrib]
         if c < C:
             sub = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[c:]]), sub, rows)
-        return sub, dn, dd, dp
+        return sub, contrib
 
-    def one_round(i, carry):
-        store, num, den, povf = carry
-        idx = jax.lax.dynamic_slice(order, (i * C,), (C,))
-        sub, dn, dd, dp = learn_rows(C, _take(blank, store, idx), idx)
-        return _put(store, idx, sub), num + dn, den + dd, povf + dp
+    def put(carry, idx, sub, contrib):
+        """Rows scattered back; num, den, proj_overflow added (one lane) or
+        set per slot (several: summed per lane at the end)."""
+        store, *acc = carry
+        if lanes == 1:
+            acc = (a + v for a, v in zip(acc, contrib))
+        else:
+            acc = (a.at[idx].set(v, mode="drop") for a, v in zip(acc, contrib))
+        return (_put(store, idx, sub), *acc)
+
+    def one_round(r, carry):
+        idx = jax.lax.dynamic_slice(order, (r * C,), (C,))
+        return put(carry, idx, *learn_rows(C, _take(blank, carry[0], idx), idx))
 
     # The first round's gather and scatter stay outside the switch, so that
     # XLA updates the slots in place (a scatter inside a branch copies them).
     idx = order[:C]
     rows = _take(blank, store, idx)
-    sizes = _chunks(cfg)
     if len(sizes) == 1:
-        sub, num, den, povf = learn_rows(C, rows, idx)
+        sub, contrib = learn_rows(C, rows, idx)
     else:
         b = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), n_part), len(sizes) - 1)
-        sub, num, den, povf = jax.lax.switch(
-            _lanes_max(b), [functools.partial(learn_rows, c) for c in sizes], rows, idx)
-    carry = (_put(store, idx, sub), num, den, povf)
-    return jax.lax.fori_loop(1, (n_part + C - 1) // C, one_round, carry)
+        sub, contrib = jax.lax.switch(b, [functools.partial(learn_rows, c) for c in sizes],
+                                      rows, idx)
+    n_acc = 1 if lanes == 1 else N
+    zeros = (jnp.zeros((n_acc,), w.dtype), jnp.zeros((n_acc,), w.dtype),
+             jnp.zeros((n_acc,), jnp.int32))
+    carry = put((store, *zeros), idx, sub, contrib)
+    store, *acc = jax.lax.fori_loop(1, (n_part + C - 1) // C, one_round, carry)
+    return (store, *(a.reshape(lanes, -1).sum(axis=1, dtype=a.dtype) for a in acc))
+
+
+@functools.lru_cache(maxsize=None)
+def _pool(cfg: LWPRConfig, lanes: int = 1):
+    """`_learn_gathered` for `lanes` submodels, as a function whose vmap
+    joins the batch's submodels into one pool (their slots end to end):
+    the batch then gathers its participating RFs together, lanes *
+    learn_chunk per round, and learns about as many rows as they number in
+    all, instead of each lane learning as many as the busiest lane needs."""
+
+    @jax.custom_batching.custom_vmap
+    def learn(store, w, part, dx, xn, yn):
+        return _learn_gathered(cfg, lanes, store, w, part, dx, xn, yn)
+
+    @learn.def_vmap
+    def _joined(axis_size, in_batched, *args):
+        bcast = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
+        args = jax.tree_util.tree_map(bcast, args, tuple(in_batched))
+        flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), args)
+        out = _pool(cfg, lanes * axis_size)(*flat)
+        out = jax.tree_util.tree_map(lambda a: a.reshape((axis_size, -1) + a.shape[1:]), out)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return learn
 
 
 def _trace(cfg, D):
@@ -1032,7 +1092,8 @@ def _update_sub(cfg: LWPRConfig, store, blank: RFState, xn, yn, finite):
 
     # Step 3: learn in every participating RF.
     if 0 < cfg.learn_chunk < K:
-        store, num, den, proj_overflow = _learn_gathered(cfg, store, blank, w, part, dx, xn, yn)
+        store, num, den, proj_overflow = _pool(cfg)(store, w, part, dx, xn[None], yn[None])
+        num, den, proj_overflow = num[0], den[0], proj_overflow[0]
     else:
         rf2, num, den, proj_overflow = _learn(cfg, rf, blank, w, part, dx, xn, yn)
         store = _like(store, rf2)

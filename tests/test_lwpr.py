@@ -419,6 +419,19 @@ def test_learn_chunk_equals_every_slot(name):
     for i in range(2):
         si, _ = stream_j(dense, lwpr.init(dense), XB[i], YB[i])
         assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), si) < 1e-9
+    # One state, four samples: vmapped over the samples only, and nested
+    # (2 x 2 lanes, joined into one pool), each lane equals its own update.
+    X4, Y4 = jnp.asarray(Xs[:4]), jnp.asarray(Ys[:4])
+    one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
+    nest = jax.vmap(one)
+    out1 = jax.jit(one)(X4, Y4)
+    out2 = jax.jit(nest)(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
+    out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
+    for i in range(4):
+        si, yi = update_j(cfg, sc, X4[i], Y4[i])
+        for out in (out1, out2):
+            assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
+            assert rel(out[1][i], yi) < 1e-9
 
 
 def _growing_8d():

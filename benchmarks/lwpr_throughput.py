@@ -51,6 +51,8 @@ def parse():
     p.add_argument("--steps", type=int, default=1000, help="updates per model in part (b)")
     p.add_argument("--chunk-buckets", default="",
                    help="comma list of LWPRConfig.chunk_buckets for part (b) (default: the config's)")
+    p.add_argument("--learn-chunks", default="",
+                   help="comma list of LWPRConfig.learn_chunk for part (b) (default: the config's)")
     p.add_argument("--epochs", type=int, default=20, help="epochs of the 500-point set in (a)")
     p.add_argument("--max-rfs", type=int, default=0, help="RF slots per output (0: task default)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
@@ -132,10 +134,14 @@ def main():
                 write(args, plat, head, rows)
 
     if args.batches:
-        cbs = [int(c) for c in args.chunk_buckets.split(",")] if args.chunk_buckets else [None]
-        for name, cb in [(n, c) for n in args.tasks.split(",") for c in cbs]:
+        ints = lambda s: [int(c) for c in s.split(",")] if s else [None]  # noqa: E731
+        for name, lc, cb in [(n, lc, cb) for n in args.tasks.split(",")
+                             for lc in ints(args.learn_chunks) for cb in ints(args.chunk_buckets)]:
             cfg, st = trained[name]
             label = "b: vmap, trained start"
+            if lc is not None:
+                cfg = dataclasses.replace(cfg, learn_chunk=lc)
+                label += f", learn_chunk {lc}"
             if cb is not None:
                 cfg = dataclasses.replace(cfg, chunk_buckets=cb)
                 label += f", chunk_buckets {cb}"

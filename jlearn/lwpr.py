@@ -1134,10 +1134,10 @@ def _consts(cfg):
     return (jnp.asarray(cfg.norm_in_vector(), dt), jnp.asarray(cfg.norm_out_vector(), dt))
 
 
-def _update_store(cfg: LWPRConfig, store, counters, x, y, squeezed=False):
-    """`update` on the slots in either store (leading axes (n_out, K), or (K,)
-    where squeezed: a one-output model) and the counters (the LWPRState
-    fields after rfs). Returns ((store, counters), y_pred)."""
+def _update_store(cfg: LWPRConfig, store, counters, x, y):
+    """`update` on the slots in either store (leading axes (n_out, K); (K,)
+    for a one-output model) and the counters (the LWPRState fields after
+    rfs). Returns ((store, counters), y_pred)."""
     dt = _fdtype()
     x = jnp.asarray(x, dt).reshape((cfg.n_in,))
     y = jnp.asarray(y, dt).reshape((cfg.n_out,))
@@ -1147,13 +1147,10 @@ def _update_store(cfg: LWPRConfig, store, counters, x, y, squeezed=False):
     yn = jnp.where(finite, y, 0.0) / norm_out
     blank = _blank_rf(cfg, dt)
     if cfg.n_out == 1:
-        # One submodel: no vmap over outputs, which would batch the rounds'
-        # loop (a select over every slot per round) for nothing.
-        sub = store if squeezed else jax.tree_util.tree_map(lambda a: a[0], store)
-        store, *rest = _update_sub(cfg, sub, blank, xn, yn[0], finite)
+        # One submodel, its slots without the output axis: fit's scan carries
+        # them so, since a size-1 leading axis costs layout copies there.
+        store, *rest = _update_sub(cfg, store, blank, xn, yn[0], finite)
         num, den, ovf, povf, pr = (a[None] for a in rest)
-        if not squeezed:
-            store = jax.tree_util.tree_map(lambda a: a[None], store)
     else:
         store, num, den, ovf, povf, pr = jax.vmap(
             functools.partial(_update_sub, cfg), in_axes=(0, None, None, 0, None))(
@@ -1173,7 +1170,11 @@ def update(cfg: LWPRConfig, state: LWPRState, x, y):
     participating RFs (doc, step 3c), in output units; 0 where none. A
     sample with a non-finite entry leaves the model untouched, is counted in
     ``n_skipped`` and returns y_pred = 0."""
-    (rfs, counters), y_pred = _update_store(cfg, state.rfs, tuple(state[1:]), x, y)
+    one = cfg.n_out == 1
+    rfs = jax.tree_util.tree_map(lambda a: a[0], state.rfs) if one else state.rfs
+    (rfs, counters), y_pred = _update_store(cfg, rfs, tuple(state[1:]), x, y)
+    if one:
+        rfs = jax.tree_util.tree_map(lambda a: a[None], rfs)
     return LWPRState(rfs, *counters), y_pred
 
 
@@ -1185,7 +1186,7 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
     one = cfg.n_out == 1  # carry (K, F): a size-1 axis costs layout copies
 
     def step(carry, xy):
-        return _update_store(cfg, *carry, xy[0], xy[1], squeezed=one)[0], None
+        return _update_store(cfg, *carry, xy[0], xy[1])[0], None
 
     dt = _fdtype()
     X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))

@@ -709,20 +709,27 @@ def _metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_st
     return M, D, alpha, b, hm, H, rr, ok0
 
 
-def _learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, keep=True):
+def _learn(cfg: LWPRConfig, rows, blank: RFState, w, part, dx, xn, yn, keep=True):
     """`_learn_cols` on the projection columns the participating RFs use
-    (n_reg + 1: room for an added one), through `_width_switch`."""
+    (n_reg + 1: room for an added one), through `_width_switch`. rows: the
+    slots as an RFState or packed (`_Packed`); they come back in that kind.
+    Packed rows stay packed through the switch, since each operand of a
+    branch is materialized as its own buffer."""
     R = cfg.n_proj
-    need = jnp.max(jnp.where(part, rf.n_reg, 0)) + 1
+    need = jnp.max(jnp.where(part, _view(blank, rows).n_reg, 0)) + 1
 
-    def at(k, rf, blank, w, part, dx):
+    def at(k, rows, blank, w, part, dx):
+        rf = _view(blank, rows)
         if k == R:
-            return _learn_cols(cfg, rf, blank, w, part, dx, xn, yn, keep)
-        sub, num, den, povf = _learn_cols(dataclasses.replace(cfg, max_proj=k), _cols(rf, k),
-                                          _cols(blank, k), w, part, dx, xn, yn, keep)
-        return _uncols(rf, sub), num, den, povf
+            sub, num, den, povf = _learn_cols(cfg, rf, blank, w, part, dx, xn, yn, keep)
+        else:
+            sub, num, den, povf = _learn_cols(dataclasses.replace(cfg, max_proj=k),
+                                              _cols(rf, k), _cols(blank, k), w, part, dx,
+                                              xn, yn, keep)
+            sub = _uncols(rf, sub)
+        return _like(rows, sub), num, den, povf
 
-    return _width_switch(cfg, need, at, rf, blank, w, part, dx)
+    return _width_switch(cfg, need, at, rows, blank, w, part, dx)
 
 
 def _learn_cols(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, keep=True):
@@ -916,20 +923,21 @@ def _view(blank, store) -> RFState:
     return store if isinstance(store, RFState) else _unpack(blank, *store)
 
 
+def _rows(store, idx):
+    """Rows idx (clipped into range), in the kind of store."""
+    return jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), store)
+
+
 def _take(blank, store, idx) -> RFState:
     """Rows idx (clipped into range) as an RFState."""
-    take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
-    if isinstance(store, RFState):
-        return jax.tree_util.tree_map(take, store)
-    return _unpack(blank, take(store.fl), take(store.ints))
+    return _view(blank, _rows(store, idx))
 
 
-def _put(store, idx, sub: RFState):
-    """Rows idx set from sub; out-of-range indices are dropped."""
+def _put(store, idx, sub):
+    """Rows idx set from sub (an RFState or rows in the kind of store);
+    out-of-range indices are dropped."""
     put = lambda a, v: a.at[idx].set(v, mode="drop")  # noqa: E731
-    if isinstance(store, RFState):
-        return jax.tree_util.tree_map(put, store, sub)
-    return _Packed(*map(put, store, _pack(sub, 1)))
+    return jax.tree_util.tree_map(put, store, _like(store, sub))
 
 
 def _set_row(store, i, one: RFState, do):
@@ -940,9 +948,9 @@ def _set_row(store, i, one: RFState, do):
     return _Packed(*map(put, store, _pack(one, 0)))
 
 
-def _like(store, rf: RFState):
-    """rf (all slots) in the kind of store."""
-    return rf if isinstance(store, RFState) else _Packed(*_pack(rf, 1))
+def _like(store, rf):
+    """rf (an RFState or rows already in the kind of store) in the kind of store."""
+    return rf if isinstance(rf, type(store)) else _Packed(*_pack(rf, 1))
 
 
 def _deactivate(store, mask):
@@ -981,16 +989,17 @@ def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
     order = jnp.full((n_round * C,), N, jnp.int32).at[jnp.where(part, rank, n_round * C)].set(
         jnp.arange(N, dtype=jnp.int32), mode="drop")
 
-    def learn_one(rf, w, p, dx, x, y):
-        one = jax.tree_util.tree_map(lambda a: a[None], (rf, w, p, dx))
+    def learn_one(row, w, p, dx, x, y):
+        one = jax.tree_util.tree_map(lambda a: a[None], (row, w, p, dx))
         sub, dn, dd, dp = _learn(cfg, one[0], blank, *one[1:], x, y, keep=False)
         return jax.tree_util.tree_map(lambda a: a[0], sub), dn, dd, dp
 
     def learn_rows(c, rows, idx):
-        """The first c of the gathered rows learned (each with its lane's
-        sample); the others as they were (their idx are N when c < C: the
-        scatters drop them). Also num, den and proj_overflow: their sums
-        (one lane) or per row (several)."""
+        """The first c of the gathered rows (in the kind of store) learned,
+        each with its lane's sample; the others as they were (their idx are N
+        when c < C: the scatters drop them). Also num, den and proj_overflow:
+        their sums (one lane) or per row (several). Packed rows stay packed
+        through the switch on c (see `_learn`)."""
         i = idx[:c]
         take = lambda a: jnp.take(a, i, axis=0, mode="clip")  # noqa: E731
         head = jax.tree_util.tree_map(lambda a: a[:c], rows)
@@ -1019,12 +1028,12 @@ def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
 
     def one_round(r, carry):
         idx = jax.lax.dynamic_slice(order, (r * C,), (C,))
-        return put(carry, idx, *learn_rows(C, _take(blank, carry[0], idx), idx))
+        return put(carry, idx, *learn_rows(C, _rows(carry[0], idx), idx))
 
     # The first round's gather and scatter stay outside the switch, so that
     # XLA updates the slots in place (a scatter inside a branch copies them).
     idx = order[:C]
-    rows = _take(blank, store, idx)
+    rows = _rows(store, idx)
     if len(sizes) == 1:
         sub, contrib = learn_rows(C, rows, idx)
     else:
@@ -1095,8 +1104,7 @@ def _update_sub(cfg: LWPRConfig, store, blank: RFState, xn, yn, finite):
         store, num, den, proj_overflow = _pool(cfg)(store, w, part, dx, xn[None], yn[None])
         num, den, proj_overflow = num[0], den[0], proj_overflow[0]
     else:
-        rf2, num, den, proj_overflow = _learn(cfg, rf, blank, w, part, dx, xn, yn)
-        store = _like(store, rf2)
+        store, num, den, proj_overflow = _learn(cfg, store, blank, w, part, dx, xn, yn)
 
     # Step 4: add an RF (copying the nearest one if it is close and
     # trustworthy), or prune.

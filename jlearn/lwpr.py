@@ -928,11 +928,6 @@ def _rows(store, idx):
     return jax.tree_util.tree_map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), store)
 
 
-def _take(blank, store, idx) -> RFState:
-    """Rows idx (clipped into range) as an RFState."""
-    return _view(blank, _rows(store, idx))
-
-
 def _put(store, idx, sub):
     """Rows idx set from sub (an RFState or rows in the kind of store);
     out-of-range indices are dropped."""
@@ -1001,15 +996,13 @@ def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
         their sums (one lane) or per row (several). Packed rows stay packed
         through the switch on c (see `_learn`)."""
         i = idx[:c]
-        take = lambda a: jnp.take(a, i, axis=0, mode="clip")  # noqa: E731
         head = jax.tree_util.tree_map(lambda a: a[:c], rows)
+        lane = jnp.minimum(i // K, lanes - 1) if lanes > 1 else None
+        wi, dxi = _rows((w, dx), i)
         if lanes == 1:
-            sub, *contrib = _learn(cfg, head, blank, take(w), i < N, take(dx), xn[0], yn[0],
-                                   keep=False)
+            sub, *contrib = _learn(cfg, head, blank, wi, i < N, dxi, xn[0], yn[0], keep=False)
         else:
-            lane = jnp.minimum(i // K, lanes - 1)
-            sub, *contrib = jax.vmap(learn_one)(head, take(w), i < N, take(dx), xn[lane],
-                                                yn[lane])
+            sub, *contrib = jax.vmap(learn_one)(head, wi, i < N, dxi, xn[lane], yn[lane])
             if c < C:
                 contrib = [jnp.concatenate([a, jnp.zeros((C - c,), a.dtype)]) for a in contrib]
         if c < C:
@@ -1114,7 +1107,7 @@ def _update_sub(cfg: LWPRConfig, store, blank: RFState, xn, yn, finite):
     slot = jnp.argmax(~active)
     do_add = need & has_free
     overflow = (need & ~has_free).astype(jnp.int32)
-    two = _take(blank, store, jnp.stack([i1, i2]))
+    two = _view(blank, _rows(store, jnp.stack([i1, i2])))
     near = jax.tree_util.tree_map(lambda a: a[0], two)
     tmpl = (w1 > TEMPLATE_FRAC * cfg.w_gen) & near.trustworthy
     fresh = blank._replace(
@@ -1155,8 +1148,7 @@ def _update_store(cfg: LWPRConfig, store, counters, x, y):
     yn = jnp.where(finite, y, 0.0) / norm_out
     blank = _blank_rf(cfg, dt)
     if cfg.n_out == 1:
-        # One submodel, its slots without the output axis: fit's scan carries
-        # them so, since a size-1 leading axis costs layout copies there.
+        # One submodel: its slots come without the output axis (`_output_axis`).
         store, *rest = _update_sub(cfg, store, blank, xn, yn[0], finite)
         num, den, ovf, povf, pr = (a[None] for a in rest)
     else:
@@ -1171,6 +1163,16 @@ def _update_store(cfg: LWPRConfig, store, counters, x, y):
     return (store, counters), jnp.where(finite, y_pred, 0.0)
 
 
+def _output_axis(cfg: LWPRConfig, store, keep: bool):
+    """A one-output model's slots (either store) without their output axis
+    (keep=False) or with it again (keep=True); others as they are. `update`
+    and `fit` carry them so, since a size-1 leading axis costs layout copies
+    in the scan."""
+    if cfg.n_out != 1:
+        return store
+    return jax.tree_util.tree_map(lambda a: a[None] if keep else a[0], store)
+
+
 def update(cfg: LWPRConfig, state: LWPRState, x, y):
     """Learn one sample (x (n_in,), y (n_out,)); returns (state, y_pred).
 
@@ -1178,12 +1180,9 @@ def update(cfg: LWPRConfig, state: LWPRState, x, y):
     participating RFs (doc, step 3c), in output units; 0 where none. A
     sample with a non-finite entry leaves the model untouched, is counted in
     ``n_skipped`` and returns y_pred = 0."""
-    one = cfg.n_out == 1
-    rfs = jax.tree_util.tree_map(lambda a: a[0], state.rfs) if one else state.rfs
+    rfs = _output_axis(cfg, state.rfs, keep=False)
     (rfs, counters), y_pred = _update_store(cfg, rfs, tuple(state[1:]), x, y)
-    if one:
-        rfs = jax.tree_util.tree_map(lambda a: a[None], rfs)
-    return LWPRState(rfs, *counters), y_pred
+    return LWPRState(_output_axis(cfg, rfs, keep=True), *counters), y_pred
 
 
 def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
@@ -1191,20 +1190,15 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y) -> LWPRState:
     the same result as calling `update` on each sample. The scan carries the
     packed slots: two buffers per step instead of one per field."""
 
-    one = cfg.n_out == 1  # carry (K, F): a size-1 axis costs layout copies
-
     def step(carry, xy):
         return _update_store(cfg, *carry, xy[0], xy[1])[0], None
 
     dt = _fdtype()
     X = jnp.asarray(X, dt).reshape((-1, cfg.n_in))
     Y = jnp.asarray(Y, dt).reshape((-1, cfg.n_out))
-    packed = _Packed(*_pack(state.rfs, 2))
-    if one:
-        packed = _Packed(*(a[0] for a in packed))
+    packed = _output_axis(cfg, _Packed(*_pack(state.rfs, 2)), keep=False)
     (packed, counters), _ = jax.lax.scan(step, (packed, tuple(state[1:])), (X, Y))
-    if one:
-        packed = _Packed(*(a[None] for a in packed))
+    packed = _output_axis(cfg, packed, keep=True)
     return LWPRState(_unpack(_blank_rf(cfg, dt), *packed), *counters)
 
 

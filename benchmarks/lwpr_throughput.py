@@ -53,6 +53,8 @@ def parse():
                    help="comma list of LWPRConfig.chunk_buckets for part (b) (default: the config's)")
     p.add_argument("--learn-chunks", default="",
                    help="comma list of LWPRConfig.learn_chunk for part (b) (default: the config's)")
+    p.add_argument("--batch-pools", default="",
+                   help="comma list of LWPRConfig.batch_pool for part (b) (default: the config's)")
     p.add_argument("--epochs", type=int, default=20, help="epochs of the 500-point set in (a)")
     p.add_argument("--max-rfs", type=int, default=0, help="RF slots per output (0: task default)")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
@@ -135,10 +137,16 @@ def main():
 
     if args.batches:
         ints = lambda s: [int(c) for c in s.split(",")] if s else [None]  # noqa: E731
-        for name, lc, cb in [(n, lc, cb) for n in args.tasks.split(",")
-                             for lc in ints(args.learn_chunks) for cb in ints(args.chunk_buckets)]:
+        strs = lambda s: s.split(",") if s else [None]  # noqa: E731
+        for name, lc, cb, bp in [(n, lc, cb, bp) for n in args.tasks.split(",")
+                                 for lc in ints(args.learn_chunks)
+                                 for cb in ints(args.chunk_buckets)
+                                 for bp in strs(args.batch_pools)]:
             cfg, st = trained[name]
             label = "b: vmap, trained start"
+            if bp is not None:
+                cfg = dataclasses.replace(cfg, batch_pool=bp)
+                label += f", batch_pool {bp}"
             if lc is not None:
                 cfg = dataclasses.replace(cfg, learn_chunk=lc)
                 label += f", learn_chunk {lc}"

@@ -15,8 +15,8 @@ With ``diag_only`` the metric arrays (M, D, alpha, b, h) are N-vectors
 columns are excluded with ``jnp.where`` and contribute exactly nothing.
 An update gathers the slots whose RFs take part in it (``learn_chunk`` at a
 time, the first round sized to them) and learns in those only; under vmap
-the batch's models gather theirs together (`_pool`), so a batch learns about
-as many slots as take part in all its models; ``fit``
+on the CPU the batch's models gather theirs together (`_pool`, ``batch_pool``),
+so a batch learns about as many slots as take part in all its models; ``fit``
 carries the slots packed into two arrays (`_pack`). Update, predict and Jacobian compute only as many
 projection columns as the RFs use (`_width_switch`: a few compiled widths,
 one branch taken per call), so spare ``max_proj`` capacity costs nothing.
@@ -67,6 +67,7 @@ W_UPDATE = 0.001  # an RF takes part in an update only if w > this
 TEMPLATE_FRAC = 0.1  # a new RF copies its neighbour if w_max > 0.1 w_gen
 KERNELS = ("gaussian", "bisquare")
 PRUNE_RULES = ("narrower", "wider")  # the RF that pruning removes
+BATCH_POOLS = ("auto", "joined", "separate")  # how a vmapped batch gathers its RFs
 
 
 # --------------------------------------------------------------------------
@@ -96,8 +97,13 @@ class LWPRConfig:
     ``learn_chunk``: the participating RFs of a sample are gathered and
     learned this many slots at a time (as many rounds as needed, so the
     result is the same), instead of computing every one of the ``max_rfs``
-    slots; 0 computes every slot. Under vmap the B models share the rounds:
-    B * learn_chunk slots a round, from any of them. ``chunk_buckets``: how many sizes the
+    slots; 0 computes every slot. ``batch_pool``: under vmap, "joined" makes
+    the B models share the rounds (B * learn_chunk slots a round, from any
+    of them), "separate" gives each model its own rounds, and "auto" (the
+    default) takes "joined" on the CPU and "separate" on other backends:
+    on a GPU the joined pool's gathers and scatters over the whole batch
+    cost more than they save (2.3x slower than separate rounds on an H200 at
+    B = 32768; results/bench/lwpr_throughput_gpu.md). ``chunk_buckets``: how many sizes the
     first round is compiled for (learn_chunk halved chunk_buckets - 1 times:
     8 and 16 by default); it takes the smallest that holds the participating
     RFs (1: always learn_chunk). ``proj_buckets``: how many projection
@@ -137,6 +143,7 @@ class LWPRConfig:
     chunk_buckets: int = 2
     proj_buckets: int = 4
     prune_rule: str = "narrower"
+    batch_pool: str = "auto"
 
     def __post_init__(self):
         def bad(field, value, why):
@@ -168,6 +175,8 @@ class LWPRConfig:
             bad("kernel", self.kernel, f"must be one of {KERNELS}")
         if self.prune_rule not in PRUNE_RULES:
             bad("prune_rule", self.prune_rule, f"must be one of {PRUNE_RULES}")
+        if self.batch_pool not in BATCH_POOLS:
+            bad("batch_pool", self.batch_pool, f"must be one of {BATCH_POOLS}")
         mp = self.max_proj
         if mp is not None:
             if isinstance(mp, bool) or not isinstance(mp, (int, np.integer)):
@@ -1057,12 +1066,23 @@ def _pool(cfg: LWPRConfig, lanes: int = 1):
     def _joined(axis_size, in_batched, *args):
         bcast = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
         args = jax.tree_util.tree_map(bcast, args, tuple(in_batched))
+        if not _joins(cfg):
+            out = jax.vmap(functools.partial(_learn_gathered, cfg, lanes))(*args)
+            return out, jax.tree_util.tree_map(lambda _: True, out)
         flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), args)
         out = _pool(cfg, lanes * axis_size)(*flat)
         out = jax.tree_util.tree_map(lambda a: a.reshape((axis_size, -1) + a.shape[1:]), out)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return learn
+
+
+def _joins(cfg: LWPRConfig) -> bool:
+    """Whether a vmapped batch joins its models' slots into one pool
+    (``batch_pool``; "auto": on the CPU only, decided when traced)."""
+    if cfg.batch_pool == "auto":
+        return jax.default_backend() == "cpu"
+    return cfg.batch_pool == "joined"
 
 
 def _trace(cfg, D):

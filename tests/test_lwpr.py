@@ -401,7 +401,8 @@ def test_learn_chunk_equals_every_slot(name):
     """Gathering the participating RFs in chunks of 1 or 3 (many rounds per
     sample), with a first round sized to them (chunk_buckets) or not, gives
     the model that computing every slot gives, also under vmap (where the
-    rounds of different models differ)."""
+    rounds of different models differ), with the batch's slots joined into
+    one pool or each model on its own (batch_pool)."""
     kw, Xs, Ys, Xt = _case(name)
     Xs, Ys = Xs[:300], Ys[:300]
     dense = lwpr.LWPRConfig(max_rfs=32, learn_chunk=0, **kw)
@@ -414,24 +415,25 @@ def test_learn_chunk_equals_every_slot(name):
         assert rel(pc, pd) < 1e-12
     two = (Xs, Xs[::-1]), (Ys, Ys[::-1])
     XB, YB = (jnp.stack(t) for t in two)
-    fit_b = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))
-    sb = fit_b(XB, YB)
-    for i in range(2):
-        si, _ = stream_j(dense, lwpr.init(dense), XB[i], YB[i])
-        assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), si) < 1e-9
-    # One state, four samples: vmapped over the samples only, and nested
-    # (2 x 2 lanes, joined into one pool), each lane equals its own update.
+    singles = [stream_j(dense, lwpr.init(dense), XB[i], YB[i])[0] for i in range(2)]
     X4, Y4 = jnp.asarray(Xs[:4]), jnp.asarray(Ys[:4])
-    one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
-    nest = jax.vmap(one)
-    out1 = jax.jit(one)(X4, Y4)
-    out2 = jax.jit(nest)(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
-    out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
-    for i in range(4):
-        si, yi = update_j(cfg, sc, X4[i], Y4[i])
-        for out in (out1, out2):
-            assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
-            assert rel(out[1][i], yi) < 1e-9
+    for pool in ("joined", "separate"):
+        cfg = dataclasses.replace(cfg, batch_pool=pool)
+        fit_b = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))
+        sb = fit_b(XB, YB)
+        for i in range(2):
+            assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), singles[i]) < 1e-9
+        # One state, four samples: vmapped over the samples only, and nested
+        # (2 x 2 lanes), each lane equals its own update.
+        one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
+        out1 = jax.jit(one)(X4, Y4)
+        out2 = jax.jit(jax.vmap(one))(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
+        out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
+        for i in range(4):
+            si, yi = update_j(cfg, sc, X4[i], Y4[i])
+            for out in (out1, out2):
+                assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
+                assert rel(out[1][i], yi) < 1e-9
 
 
 def _growing_8d():
@@ -510,6 +512,7 @@ BAD = [
     (dict(n_in=2, proj_buckets=0), "proj_buckets"),
     (dict(n_in=2, chunk_buckets=0), "chunk_buckets"),
     (dict(n_in=2, prune_rule="larger"), "prune_rule"),
+    (dict(n_in=2, batch_pool="shared"), "batch_pool"),
     (dict(n_in=2, proj_buckets=True), "proj_buckets"),
 ]
 

@@ -99,7 +99,8 @@ class LWPRConfig:
     result is the same), instead of computing every one of the ``max_rfs``
     slots; 0 computes every slot. ``batch_pool``: under vmap, "joined" makes
     the B models share the rounds (B * learn_chunk slots a round, from any
-    of them), "separate" gives each model its own rounds, and "auto" (the
+    of them), "separate" gives each model its own rounds (as many, and the
+    first as large, as the batch's busiest model needs), and "auto" (the
     default) takes "joined" on the CPU and "separate" on other backends:
     on a GPU the joined pool's gathers and scatters over the whole batch
     cost more than they save (2.3x slower than separate rounds on an H200 at
@@ -970,7 +971,7 @@ def _chunks(cfg: LWPRConfig) -> tuple:
     return tuple(sorted({max(1, -(-C // 2 ** i)) for i in range(nb)}))
 
 
-def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
+def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn, n_size=None):
     """`_learn` on the participating slots only, for `lanes` submodels whose
     slots lie end to end (store, w, part, dx: leading axis lanes * max_rfs;
     xn (lanes, n_in), yn (lanes,)). The participating slots are gathered in
@@ -979,14 +980,16 @@ def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
     are independent in step 3); the cost follows the number of participating
     RFs (a handful per submodel) instead of max_rfs. The first round takes
     the smallest size of `_chunks` (times lanes) that holds them all, if one
-    does, through `lax.switch`. Returns (store, num, den, proj_overflow), the
-    last three per lane. Under vmap see `_pool`."""
+    does, through `lax.switch`. n_size (default: the number participating,
+    at least that) is what the rounds are sized for. Returns (store, num,
+    den, proj_overflow), the last three per lane. Under vmap see `_pool`."""
     K = cfg.max_rfs
     N = lanes * K
     sizes = tuple(lanes * c for c in _chunks(cfg))
     C = sizes[-1]
     blank = _blank_rf(cfg, _fdtype())
     n_part = jnp.sum(part.astype(jnp.int32))
+    n_size = n_part if n_size is None else n_size
     rank = jnp.cumsum(part.astype(jnp.int32)) - 1
     n_round = -(-N // C)
     # order[j]: slot of the j-th participating RF; N (out of range) past the end.
@@ -1039,39 +1042,77 @@ def _learn_gathered(cfg: LWPRConfig, lanes: int, store, w, part, dx, xn, yn):
     if len(sizes) == 1:
         sub, contrib = learn_rows(C, rows, idx)
     else:
-        b = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), n_part), len(sizes) - 1)
+        b = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes), n_size), len(sizes) - 1)
         sub, contrib = jax.lax.switch(b, [functools.partial(learn_rows, c) for c in sizes],
                                       rows, idx)
     n_acc = 1 if lanes == 1 else N
     zeros = (jnp.zeros((n_acc,), w.dtype), jnp.zeros((n_acc,), w.dtype),
              jnp.zeros((n_acc,), jnp.int32))
     carry = put((store, *zeros), idx, sub, contrib)
-    store, *acc = jax.lax.fori_loop(1, (n_part + C - 1) // C, one_round, carry)
+    store, *acc = jax.lax.fori_loop(1, (n_size + C - 1) // C, one_round, carry)
     return (store, *(a.reshape(lanes, -1).sum(axis=1, dtype=a.dtype) for a in acc))
+
+
+def _broadcast(axis_size, in_batched, args):
+    """args with the batch axis in front (custom_vmap rules)."""
+    bcast = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
+    return jax.tree_util.tree_map(bcast, args, tuple(in_batched))
+
+
+def _merge(args):
+    """The two leading axes of every array made one."""
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), args)
+
+
+def _split(axis_size, out):
+    """Inverse of `_merge`: the leading axis back into (axis_size, -1)."""
+    return jax.tree_util.tree_map(lambda a: a.reshape((axis_size, -1) + a.shape[1:]), out)
 
 
 @functools.lru_cache(maxsize=None)
 def _pool(cfg: LWPRConfig, lanes: int = 1):
-    """`_learn_gathered` for `lanes` submodels, as a function whose vmap
-    joins the batch's submodels into one pool (their slots end to end):
-    the batch then gathers its participating RFs together, lanes *
-    learn_chunk per round, and learns about as many rows as they number in
-    all, instead of each lane learning as many as the busiest lane needs."""
+    """`_learn_gathered` for `lanes` submodels, as a function with a batching
+    rule (``batch_pool``, `_joins`). Joined, a batch's submodels become one
+    pool (their slots end to end): the batch gathers its participating RFs
+    together, lanes * learn_chunk per round, and learns about as many rows as
+    they number in all, instead of each lane learning as many as the busiest
+    lane needs. Separate, each model keeps its own rounds (`_separate`)."""
 
     @jax.custom_batching.custom_vmap
     def learn(store, w, part, dx, xn, yn):
         return _learn_gathered(cfg, lanes, store, w, part, dx, xn, yn)
 
     @learn.def_vmap
-    def _joined(axis_size, in_batched, *args):
-        bcast = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)  # noqa: E731
-        args = jax.tree_util.tree_map(bcast, args, tuple(in_batched))
-        if not _joins(cfg):
-            out = jax.vmap(functools.partial(_learn_gathered, cfg, lanes))(*args)
-            return out, jax.tree_util.tree_map(lambda _: True, out)
-        flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), args)
-        out = _pool(cfg, lanes * axis_size)(*flat)
-        out = jax.tree_util.tree_map(lambda a: a.reshape((axis_size, -1) + a.shape[1:]), out)
+    def _batched(axis_size, in_batched, *args):
+        args = _broadcast(axis_size, in_batched, args)
+        if _joins(cfg):
+            out = _split(axis_size, _pool(cfg, lanes * axis_size)(*_merge(args)))
+        else:
+            out = _separate(cfg, lanes)(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return learn
+
+
+@functools.lru_cache(maxsize=None)
+def _separate(cfg: LWPRConfig, lanes: int):
+    """`_learn_gathered` mapped over a leading axis of models, each with its
+    own slots and rounds, the rounds sized for the batch's busiest model
+    (n_size): the first round's switch and the loop over further rounds then
+    take one branch and one trip count for the whole batch. Sized per model,
+    both would be batched, and a batched switch computes every branch, a
+    batched loop selects every carried array (the whole store) per round. A
+    further vmap folds its axis into the models'."""
+
+    @jax.custom_batching.custom_vmap
+    def learn(store, w, part, dx, xn, yn):
+        n_size = jnp.max(jnp.sum(part.astype(jnp.int32), axis=-1))
+        one = functools.partial(_learn_gathered, cfg, lanes, n_size=n_size)
+        return jax.vmap(one)(store, w, part, dx, xn, yn)
+
+    @learn.def_vmap
+    def _nested(axis_size, in_batched, *args):
+        out = _split(axis_size, learn(*_merge(_broadcast(axis_size, in_batched, args))))
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return learn

@@ -423,18 +423,19 @@ def test_learn_chunk_equals_every_slot(name):
         sb = fit_b(XB, YB)
         for i in range(2):
             assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), singles[i]) < 1e-9
-    # One state, four samples, the lanes joined: vmapped over the samples
+    # One state, four samples, in either pool: vmapped over the samples
     # only, and nested (2 x 2 lanes), each lane equals its own update.
-    cfg = dataclasses.replace(cfg, batch_pool="joined")
-    one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
-    out1 = jax.jit(one)(X4, Y4)
-    out2 = jax.jit(jax.vmap(one))(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
-    out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
-    for i in range(4):
-        si, yi = update_j(cfg, sc, X4[i], Y4[i])
-        for out in (out1, out2):
-            assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
-            assert rel(out[1][i], yi) < 1e-9
+    for pool in ("joined", "separate"):
+        cfg = dataclasses.replace(cfg, batch_pool=pool)
+        one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
+        out1 = jax.jit(one)(X4, Y4)
+        out2 = jax.jit(jax.vmap(one))(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
+        out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
+        for i in range(4):
+            si, yi = update_j(cfg, sc, X4[i], Y4[i])
+            for out in (out1, out2):
+                assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
+                assert rel(out[1][i], yi) < 1e-9
 
 
 def _growing_8d():

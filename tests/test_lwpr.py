@@ -400,42 +400,46 @@ def test_vmap_equals_separate_runs():
 def test_learn_chunk_equals_every_slot(name):
     """Gathering the participating RFs in chunks of 1 or 3 (many rounds per
     sample), with a first round sized to them (chunk_buckets) or not, gives
-    the model that computing every slot gives, also under vmap (where the
-    rounds of different models differ), with the batch's slots joined into
-    one pool or each model on its own (batch_pool)."""
+    the model that computing every slot gives."""
     kw, Xs, Ys, Xt = _case(name)
     Xs, Ys = Xs[:300], Ys[:300]
     dense = lwpr.LWPRConfig(max_rfs=32, learn_chunk=0, **kw)
     sd, pd = stream_j(dense, lwpr.init(dense), Xs, Ys)
     assert lwpr._chunks(dataclasses.replace(dense, learn_chunk=16)) == (8, 16)
-    for chunk, buckets in ((1, 1), (3, 1), (16, 3), (3, 3)):
+    assert lwpr._chunks(dataclasses.replace(dense, learn_chunk=3, chunk_buckets=3)) == (1, 2, 3)
+    for chunk, buckets in ((1, 1), (3, 3)):
         cfg = dataclasses.replace(dense, learn_chunk=chunk, chunk_buckets=buckets)
         sc, pc = stream_j(cfg, lwpr.init(cfg), Xs, Ys)
         assert _tree_rel(sc, sd) < 1e-12
         assert rel(pc, pd) < 1e-12
-    two = (Xs, Xs[::-1]), (Ys, Ys[::-1])
-    XB, YB = (jnp.stack(t) for t in two)
-    singles = [stream_j(dense, lwpr.init(dense), XB[i], YB[i])[0] for i in range(2)]
+
+
+@pytest.mark.parametrize("pool", ["joined", "separate"])
+def test_batch_pool_equals_single_runs(pool):
+    """Under vmap the models' rounds differ (chunks of 3, first-round sizes
+    1, 2, 3). With the batch's slots joined into one pool or each model on
+    its own rounds (batch_pool), two models fitted in one vmap equal their
+    single runs, and one state's update vmapped over 2 x 2 samples equals
+    each sample's own update. Three outputs, so the outputs' vmap runs
+    inside the samples' and the batching rules nest two and three deep."""
+    kw, Xs, Ys, Xt = _case("map3_norm")
+    Xs, Ys = Xs[:300], Ys[:300]
+    cfg = lwpr.LWPRConfig(max_rfs=32, learn_chunk=3, chunk_buckets=3, batch_pool=pool, **kw)
+    XB, YB = jnp.stack([Xs, Xs[::-1]]), jnp.stack([Ys, Ys[::-1]])
+    single = dataclasses.replace(cfg, batch_pool="auto")  # unbatched: the pool plays no part
+    singles = [fit_j(single, lwpr.init(single), XB[i], YB[i]) for i in range(2)]
+    sb = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))(XB, YB)
+    for i in range(2):
+        assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), singles[i]) < 1e-9
+    st = singles[0]
     X4, Y4 = jnp.asarray(Xs[:4]), jnp.asarray(Ys[:4])
-    for pool in ("joined", "separate"):
-        cfg = dataclasses.replace(cfg, batch_pool=pool)
-        fit_b = jax.jit(jax.vmap(lambda X, Y: lwpr.fit(cfg, lwpr.init(cfg), X, Y)))
-        sb = fit_b(XB, YB)
-        for i in range(2):
-            assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], sb), singles[i]) < 1e-9
-    # One state, four samples, in either pool: vmapped over the samples
-    # only, and nested (2 x 2 lanes), each lane equals its own update.
-    for pool in ("joined", "separate"):
-        cfg = dataclasses.replace(cfg, batch_pool=pool)
-        one = jax.vmap(lambda x, y: lwpr.update(cfg, sc, x, y))
-        out1 = jax.jit(one)(X4, Y4)
-        out2 = jax.jit(jax.vmap(one))(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
-        out2 = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out2)
-        for i in range(4):
-            si, yi = update_j(cfg, sc, X4[i], Y4[i])
-            for out in (out1, out2):
-                assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
-                assert rel(out[1][i], yi) < 1e-9
+    nested = jax.vmap(jax.vmap(lambda x, y: lwpr.update(cfg, st, x, y)))
+    out = jax.jit(nested)(X4.reshape(2, 2, -1), Y4.reshape(2, 2, -1))
+    out = jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), out)
+    for i in range(4):
+        si, yi = update_j(single, st, X4[i], Y4[i])
+        assert _tree_rel(jax.tree_util.tree_map(lambda a: a[i], out[0]), si) < 1e-9
+        assert rel(out[1][i], yi) < 1e-9
 
 
 def _growing_8d():

@@ -1,15 +1,21 @@
 """Driving loop speed: ms per frame of the online loop, and frames/s with cars vmapped.
 
-One frame = render + Gist + PCA + LWPR predict (+ LWPR update on a manual
-frame) + car step, exactly `jlearn.drive.scenario.frame`, run as the
-scenario runs it (`run_chunk`: a jitted lax.scan over frames). The target
-(drive-design.md) is under 10 ms per frame on one CPU core.
+One frame = render + Gist + PCA + learner predict and readiness (+ learner
+update on a manual frame) + teacher, operator, car step, exactly
+`jlearn.drive.scenario.frame`, run as the scenario runs it (a jitted lax.scan
+over frames): `run_chunk` for one car, `run_chunk_batch` for cars sharing the
+chapter's world, `run_chunk_worlds` for cars each in its own drawn world
+(`--world random`, the seeds study: `--distinct` worlds drawn and built, repeated
+over the cars). The target (drive-design.md) is under 10 ms per frame on one CPU
+core.
 
 One CPU core (pins the process and turns XLA's threading off):
     python benchmarks/drive_frame.py --cores 1 --cars 1
-The vmapped batches (each car with its own LWPR model, as the scenario's
-seeds; on a GPU, `benchmarks/run_gpu.sh` runs this row set):
-    python benchmarks/drive_frame.py --cores 0 --cars 1 64 1024 --pca 256 32
+The batched scenario over drawn worlds at 1, 64 and 1024 seeds (a GPU; on the
+2-core CPU stop at 64 with --cars 1 64):
+    python benchmarks/drive_frame.py --cores 0 --world random --cars 1 64 1024 --pca 32
+The chapter's world, both learners:
+    python benchmarks/drive_frame.py --cores 0 --cars 1 64 --pca 32 --learner lwpr mlp
 Prints a Markdown table and writes results/bench/drive_frame_<platform>.md.
 """
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import os
 import shlex
 import sys
@@ -28,7 +35,13 @@ def _args(argv=None):
     ap.add_argument("--cores", type=int, default=1,
                     help="pin to this many CPU cores and single-thread XLA when 1 (0: leave as is)")
     ap.add_argument("--cars", type=int, nargs="+", default=[1], help="cars per call (1 = no vmap)")
-    ap.add_argument("--pca", type=int, nargs="+", default=[256], help="PCA dimensions (LWPR inputs)")
+    ap.add_argument("--pca", type=int, nargs="+", default=[256], help="PCA dimensions (learner inputs)")
+    ap.add_argument("--world", choices=("chapter", "random"), default="chapter",
+                    help="cars share the chapter's world, or each drives its own drawn world")
+    ap.add_argument("--distinct", type=int, default=8,
+                    help="drawn worlds built for --world random (repeated over the cars)")
+    ap.add_argument("--learner", nargs="+", choices=("lwpr", "mlp"), default=["lwpr"],
+                    help="learners to time")
     ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
     ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")
     ap.add_argument("--batch-frames", type=int, default=4, help="frames per timed call, vmapped cars")
@@ -55,8 +68,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-from jlearn import gist, lwpr, pca  # noqa: E402
+from jlearn import gist, learner, lwpr, pca  # noqa: E402
 from jlearn.drive import camera, car, scenario, track  # noqa: E402
+from jlearn.drive import worlds as dworlds  # noqa: E402
 from jlearn.drive.scenario import DriveConfig, Phase  # noqa: E402
 
 
@@ -76,25 +90,37 @@ def timed(fn, repeats):
     return np.array(wall), np.array(cpu)
 
 
-def setup(k: int, max_rfs):
-    """World, a PCA basis from 300 teacher frames and an LWPR model trained on
-    them, the target being the car's heading change per frame (the steering
-    it executed), so that its RFs take part in updates and grow projections
-    as the scenario's do; they set the cost of an update."""
+def setup(k: int, max_rfs, learner_name: str = "lwpr"):
+    """World, a PCA basis from 300 teacher frames and a model trained on them
+    (the scenario's learner config `lc`), the target being the car's heading
+    change per frame (the steering it executed), so that LWPR's RFs take part
+    in updates and grow projections as the scenario's do (they set the cost of
+    an update) and the network's window holds 300 samples."""
     kw = {} if max_rfs is None else {"max_rfs": max_rfs}
     cfg = DriveConfig(pca_dim=k, phases=(Phase("bench", laps=1.0, demo_corners=1000),), chunk=30,
-                      pca_laps=0.5, **kw)
+                      pca_laps=0.5, learner=learner_name, **kw)
     worlds = scenario.make_worlds(cfg)
     w = worlds["bench"]
     c0 = car.from_pose(track.pose_at(w.trk, 0.0))
     G, P = scenario._teacher_scan_jit(cfg, 300, w, c0, scenario.teacher.init(cfg.teacher),
                                       jax.random.PRNGKey(0))
     per, lcfg, _ = scenario.fit_perception(cfg, G)
+    lc = scenario.learner_config(cfg, lcfg)
     Z = jax.vmap(lambda g: pca.project(per.pca, g))(G)
     dyaw = jnp.angle(jnp.exp(1j * jnp.diff(P[:, 2])))
-    ls = lwpr.fit(lcfg, lwpr.init(lcfg), Z[:-1], dyaw[:, None] / jnp.max(jnp.abs(dyaw)),
-                  execution=scenario.LWPR_EXECUTION)
-    return cfg, lcfg, w, per, ls
+    ls, _ = jax.jit(learner.fit, static_argnums=0)(
+        lc, learner.init(lc, jax.random.PRNGKey(2)), Z[:-1],
+        dyaw[:, None] / jnp.max(jnp.abs(dyaw)))
+    return cfg, lcfg, lc, w, per, ls
+
+
+def drawn(cfg, n_distinct: int, B: int):
+    """B cars' worlds: n_distinct worlds drawn (seeds 0..n_distinct-1) and built, repeated."""
+    ranges = dworlds.WorldRanges(world="random")
+    built = [dworlds.build(dworlds.draw(ranges, s), ranges) for s in range(min(n_distinct, B))]
+    idx = np.arange(B) % len(built)
+    data = dworlds.stack_worlds([built[i] for i in idx])
+    return scenario.drawn_world(data, "cw"), data
 
 
 def carry_for(cfg, w, ls, key):
@@ -134,47 +160,66 @@ def main(a):
     total_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     max_gb = a.max_gb if a.max_gb is not None else (0.6 * total_gb if platform_name == "cpu" else 1e9)
     rows, comp_rows, notes, models = [], [], [], []
-    for k in a.pca:
-        cfg, lcfg, w, per, ls = setup(k, a.max_rfs)
-        act = np.asarray(ls.rfs.active)
-        used = np.bincount(np.asarray(ls.rfs.n_reg)[act])
-        models.append(f"- LWPR model of the PCA-{k} rows: {int(act.sum())} RFs, projections in "
-                      "use: " + ", ".join(f"{c} RFs with {r}" for r, c in enumerate(used) if c)
-                      + f"; compiled widths {lwpr._widths(lcfg)}")
+    for k, lname in itertools.product(a.pca, a.learner):
+        cfg, lcfg, lc, w, per, ls = setup(k, a.max_rfs, lname)
+        if lname == "lwpr":
+            act = np.asarray(ls.rfs.active)
+            used = np.bincount(np.asarray(ls.rfs.n_reg)[act])
+            models.append(f"- LWPR model of the PCA-{k} rows: {int(act.sum())} RFs, projections "
+                          "in use: " + ", ".join(f"{c} RFs with {r}" for r, c in enumerate(used)
+                                                 if c) + f"; compiled widths "
+                          f"{lwpr.engine._widths(lcfg, lwpr.engine.execution(scenario.LWPR_EXECUTION))}")
+        else:
+            models.append(f"- MLP of the PCA-{k} rows: hidden {lc.hidden}, ensemble "
+                          f"{lc.ensemble}, window {lc.window} ({int(learner.size(lc, ls))} "
+                          f"samples held), {lc.steps_per_sample} steps of batch {lc.batch} a sample")
         state_gb = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(ls)) / 2**30
-        if 1 in a.cars:
+        if 1 in a.cars and lname == "lwpr" and a.world == "chapter":
             for name, (wm, cm) in components(cfg, lcfg, w, per, ls, a.repeats).items():
                 comp_rows.append((k, name, wm, cm))
         for B in a.cars:
-            if B * state_gb > max_gb:
-                notes.append(f"PCA {k}, {B} cars skipped: LWPR states {B * state_gb:.1f} GB > {max_gb:.1f} GB")
+            tex_gb = 0.0
+            if a.world == "random":
+                r0 = dworlds.WorldRanges()
+                tex_gb = 3 * (r0.canvas_m * r0.px_per_m) ** 2 / 2**30  # textures (+ stacking copies)
+            if B * (state_gb + tex_gb) > max_gb:
+                notes.append(f"PCA {k}, {lname}, {B} cars skipped: states and textures "
+                             f"{B * (state_gb + tex_gb):.1f} GB > {max_gb:.1f} GB")
                 continue
+            wb = drawn(cfg, a.distinct, B)[0] if a.world == "random" else None
             for manual in (True, False):
                 demo = jnp.asarray(1000 if manual else 0, jnp.int32)
                 learn = jnp.asarray(manual)
-                if B == 1:
+                if B == 1 and a.world == "chapter":
                     n = a.frames
                     c = carry_for(cfg, w, ls, jax.random.PRNGKey(1))
                     if not manual:
                         c = c._replace(op=scenario.operator.init(True))
                     fn = lambda c=c, n=n, demo=demo, learn=learn: scenario.run_chunk(  # noqa: E731
-                        cfg, lcfg, n, w, per, c, demo, learn)[1]["u_exec"]
+                        cfg, lc, n, w, per, c, demo, learn)[1]["u_exec"]
                 else:
-                    n = a.batch_frames
+                    n = a.frames if B == 1 else a.batch_frames
                     keys = jax.random.split(jax.random.PRNGKey(1), B)
                     lsb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), ls)
-                    c = jax.vmap(lambda kk, l: carry_for(cfg, w, l, kk))(keys, lsb)
+                    if wb is None:
+                        c = jax.vmap(lambda kk, l: carry_for(cfg, w, l, kk))(keys, lsb)
+                    else:
+                        c = jax.vmap(lambda ww, kk, l: carry_for(cfg, ww, l, kk))(wb, keys, lsb)
                     if not manual:
                         c = c._replace(op=jax.vmap(lambda _: scenario.operator.init(True))(keys))
-                    fn = lambda c=c, n=n, demo=demo, learn=learn: scenario.run_chunk_batch(  # noqa: E731
-                        cfg, lcfg, n, w, per, c, demo, learn)[1]["u_exec"]
+                    run = scenario.run_chunk_batch if wb is None else scenario.run_chunk_worlds
+                    ww = w if wb is None else wb
+                    fn = lambda c=c, n=n, demo=demo, learn=learn, run=run, ww=ww: run(  # noqa: E731
+                        cfg, lc, n, ww, per, c, demo, learn)[1]["u_exec"]
                 wall, cpu = timed(fn, a.repeats)
                 fw = np.median(wall) / (n * B)
                 fc = np.median(cpu) / (n * B)
-                rows.append((k, B, "manual (predict + update)" if manual else "autonomous (predict)",
-                             n, fw * 1e3, np.min(wall) / (n * B) * 1e3, fc * 1e3, 1 / fw))
+                rows.append((k, lname, B, "manual (predict + update)" if manual else
+                             "autonomous (predict)", n, fw * 1e3, np.min(wall) / (n * B) * 1e3,
+                             fc * 1e3, 1 / fw))
                 print(rows[-1], flush=True)
                 del c, fn
+            del wb
     cmd = " ".join(shlex.quote(x) for x in ["python"] + sys.argv)
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
     cores = len(os.sched_getaffinity(0))
@@ -184,6 +229,7 @@ def main(a):
         f"- platform: {platform_name}, device: {dev.device_kind}",
         f"- CPU: {cpu_model()}, cores usable by this process: {cores} (of {os.cpu_count()})"
         + (", XLA single-threaded" if a.cores == 1 else ""),
+        f"- worlds: {'each car its own drawn world (world=random, ' + str(a.distinct) + ' distinct, repeated), run_chunk_worlds' if a.world == 'random' else 'the chapter world shared by the cars'}",
         f"- jax {jax.__version__}, dtype {jnp.zeros(()).dtype}, camera {cfg.camera.size} x "
         f"{cfg.camera.size}, Gist {gist.n_features(cfg.gist)} features, LWPR max_rfs "
         f"{lcfg.max_rfs}, max_proj {lcfg.max_proj}, diag_only",
@@ -191,18 +237,20 @@ def main(a):
         f"load average at end: {load}",
         *models,
         "",
-        "One frame = `scenario.frame` (render + Gist + PCA + LWPR predict, + LWPR update "
-        "when manual, + teacher, operator, car step) inside the scenario's jitted scan. "
+        "One frame = `scenario.frame` (render + Gist + PCA + learner predict and readiness, "
+        "+ learner update when manual, + teacher, operator, car step) inside the scenario's "
+        "jitted scan. frames/s counts the frames of all cars. "
         "An LWPR update costs in proportion to the RFs that take part in it and the "
         "projection columns they use. Wall: elapsed; CPU: "
         "process CPU time (all threads), the cost on a core of its own when the machine "
         "is shared.", "",
-        "| PCA dims | cars | frame kind | frames per call | wall ms/frame (median) | "
+        "| PCA dims | learner | cars | frame kind | frames per call | wall ms/frame (median) | "
         "wall ms/frame (min) | CPU ms/frame (median) | frames/s (wall) |",
-        "|---:|---:|---|---:|---:|---:|---:|---:|",
+        "|---:|---|---:|---|---:|---:|---:|---:|---:|",
     ]
-    for k, B, kind, n, wm, wmin, cm, fps in rows:
-        lines.append(f"| {k} | {B} | {kind} | {n} | {wm:.2f} | {wmin:.2f} | {cm:.2f} | {fps:.0f} |")
+    for k, lname, B, kind, n, wm, wmin, cm, fps in rows:
+        lines.append(f"| {k} | {lname} | {B} | {kind} | {n} | {wm:.2f} | {wmin:.2f} | {cm:.2f} "
+                     f"| {fps:.0f} |")
     if comp_rows:
         lines += ["", "Stages alone (one car, each jitted on its own; median ms per call):", "",
                   "| PCA dims | stage | wall ms | CPU ms |", "|---:|---|---:|---:|"]

@@ -5,13 +5,17 @@
 # under `out` (outputs/, git-ignored); `out=results/reach/paper` rewrites the committed copy.
 # _self_ comes before the groups so that a group (experiment=drive) may set hydra.* itself;
 # experiment comes last so that it may override another group (experiment=drive: lwpr=drive).
+# learner picks the learnt model (lwpr | mlp); lwpr and mlp hold each one's settings, their
+# defaults the experiment's (mlp: the generated schema, as lwpr=reach).
 defaults:
   - jlearn_schema
   - _self_
   - arm: planar3
   - method: integrated
   - noise: paper
+  - learner: lwpr
   - lwpr: reach
+  - mlp: reach_schema
   - experiment: reach
 
 sweep_name: paper
@@ -69,19 +73,25 @@ hydra:
       writes it; another process waits (lock_timeout=S: gives up after S seconds).
 
       Config groups (choose with GROUP=OPTION, set values with GROUP.KEY=VALUE):
-        experiment     reach (default) | drive (PCA 32) | drive_chapter (PCA 256) | drive_fast (= drive)
+        experiment     reach (default) | reach_pose (7-DoF arm, 6-DoF poses) | drive (PCA 32) | drive_chapter (PCA 256) | drive_fast (= drive)
         method         lm | naive | integrated | integrated_once | integrated_model | integrated_broyden | integrated_true
-        arm            planar3 | planar3_limited        (arm.wrap=all|first)
+        arm            planar3 | planar3_limited        (arm.wrap=all|first); kuka_lwr (experiment=reach_pose)
+        world          chapter (default) | random       (experiment=drive: the chapter's track, or one world drawn per seed)
         noise          paper | low | medium | high
+        learner        lwpr (default) | mlp              (the learnt model; docs/learners.md)
         lwpr           reach | narrow | wide | drive     (e.g. lwpr.init_D=800, lwpr.max_rfs=256; experiment=drive picks drive)
+        mlp            the MLP's settings                (e.g. mlp.hidden=[64,64], mlp.steps_per_sample=4, mlp.window=1024)
         hydra/launcher basic | joblib | local_processes | submitit_local | submitit_slurm | slurm_gpu | ray
 
       Examples:
         jlearn                                         the chapter's sweep
         jlearn -cd sweeps -cn seeds_100                a named sweep (sweeps/README.md)
         jlearn method=naive experiment.runs=5 hydra.mode=RUN   one job
+        jlearn learner=mlp                             the chapter's sweep with the online MLP
         jlearn experiment.precision=float32 arm.wrap=first      other settings
         jlearn experiment=drive                        the driving scenario
+        jlearn experiment=drive world=random experiment.seeds=4   driving over randomised worlds
+        jlearn experiment=reach_pose arm=kuka_lwr      6-DoF pose reaching with the 7-DoF arm
         jlearn-report outputs/reach/paper              rebuild a report
 
       The composed config (every value; `--cfg job` prints it alone):

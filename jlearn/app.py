@@ -121,23 +121,28 @@ class JaxConf:
 # --------------------------------------------------------------------------- generated schemas
 
 _PRIMITIVES = (bool, int, float, str)
-# Nested dataclass fields of an experiment shown as top-level nodes (`lwpr.init_D=800`).
-HOISTED = ("lwpr",)
-# LWPRConfig fields an experiment sets from its task (inputs, outputs): not config values.
-DERIVED = {"lwpr": ("n_in", "n_out")}
+# Nested dataclass fields of an experiment shown as top-level nodes (`lwpr.init_D=800`,
+# `mlp.hidden=[64,64]`), where the experiment has them.
+HOISTED = ("lwpr", "mlp")
+# Learner config fields an experiment sets from its task (inputs, outputs): not config values.
+DERIVED = {"lwpr": ("n_in", "n_out"), "mlp": ("n_in", "n_out")}
 # Reaching fields shown in the method and arm groups (every other field: experiment.*).
 # The arm's model name is `arm.name` (ReachConfig.arm).
 REACH_GROUPS = {
     "method": ("method", "jacobian", "damping", "lam0", "fd_h", "w_cut", "fd_lam_reset",
                "ascent_steps", "bisect_steps"),
     "arm": ("arm", "limits", "wrap"),
+    "learner": ("learner",),
 }
-REACH_KEYS = {("arm", "arm"): "name"}
+REACH_KEYS = {("arm", "arm"): "name", ("learner", "learner"): "name"}
 # Values of the app's own in each node: (name, type, default, lowest allowed).
 EXTRAS = {
     ("reach", "experiment"): (("name", str, "reach", None), ("runs", int, 10, 1),
                               ("seed", int, 0, 0), ("first_run", int, 0, 0)),
     ("reach", "method"): (("name", str, "integrated", None),),
+    ("reach_pose", "experiment"): (("name", str, "reach_pose", None), ("runs", int, 10, 1),
+                                   ("seed", int, 0, 0), ("first_run", int, 0, 0)),
+    ("reach_pose", "method"): (("name", str, "integrated", None),),
     ("drive", "experiment"): (("name", str, "drive", None), ("seeds", int, 1, 1),
                               ("seed", int, 0, 0)),
 }
@@ -253,6 +258,10 @@ def _experiment_class(kind: str) -> type:
         from jlearn import reach
 
         return reach.ReachConfig
+    if kind == "reach_pose":
+        from jlearn import reach_pose
+
+        return reach_pose.PoseConfig
     from jlearn.drive import scenario
 
     return scenario.DriveConfig
@@ -283,12 +292,31 @@ def reach_schemas() -> Dict[str, type]:
     return out
 
 
+def pose_schemas() -> Dict[str, type]:
+    """Node schemas of the pose experiment (reach_pose.PoseConfig), in reaching's groups:
+    experiment, method, arm, lwpr."""
+    cls = _experiment_class("reach_pose")
+    names = {f.name for f in dataclasses.fields(cls)}
+    placed = sorted({n for fs in REACH_GROUPS.values() for n in fs})
+    hoisted = [n for n in HOISTED if n in names]
+    out = {"experiment": schema_of(cls, "PoseExperimentSchema", skip=placed + hoisted,
+                                   extra=EXTRAS[("reach_pose", "experiment")])}
+    for node, fs in REACH_GROUPS.items():
+        out[node] = schema_of(cls, f"Pose{node.capitalize()}Schema", only=fs,
+                              keys={f: k for (g, f), k in REACH_KEYS.items() if g == node},
+                              extra=EXTRAS.get(("reach_pose", node), ()))
+    for node in hoisted:
+        out[node] = schema_of(type(field_default(cls, node)), f"Pose{node.capitalize()}Schema",
+                              field_default(cls, node), skip=DERIVED.get(node, ()))
+    return out
+
+
 def drive_schemas() -> Dict[str, type]:
     """Node schemas of the driving experiment: experiment, lwpr."""
     cls = _experiment_class("drive")
-    out = {"experiment": schema_of(cls, "DriveExperimentSchema", skip=HOISTED,
+    out = {"experiment": schema_of(cls, "DriveExperimentSchema", skip=HOISTED + ("learner",),
                                    extra=EXTRAS[("drive", "experiment")])}
-    for node in HOISTED:
+    for node in (n for n in HOISTED if n in {f.name for f in dataclasses.fields(cls)}):
         out[node] = _hoisted_schema(cls, "drive", node)
     return out
 
@@ -300,7 +328,9 @@ class JLearnConf:
     experiment: Any = MISSING
     arm: Any = None
     method: Any = None
+    learner: Any = None
     lwpr: Any = MISSING
+    mlp: Any = None
     noise: NoiseConf = field(default_factory=NoiseConf)
     report: ReportConf = field(default_factory=ReportConf)
     jax: JaxConf = field(default_factory=JaxConf)
@@ -322,7 +352,8 @@ def register_configs() -> None:
         OmegaConf.register_new_resolver("jlearn_job", _job_dir_name)
     cs = ConfigStore.instance()
     cs.store(name="jlearn_schema", node=JLearnConf)
-    for kind, schemas in (("reach", reach_schemas()), ("drive", drive_schemas())):
+    for kind, schemas in (("reach", reach_schemas()), ("drive", drive_schemas()),
+                          ("reach_pose", pose_schemas())):
         for node, schema in schemas.items():
             cs.store(group=node, name=f"{kind}_schema", node=schema)
 
@@ -335,8 +366,8 @@ register_configs()
 
 def _kind(cfg: DictConfig) -> str:
     name = cfg.experiment.name
-    if name not in ("reach", "drive"):
-        raise ConfigError(f"experiment.name must be reach or drive, got {name!r}")
+    if name not in ("reach", "drive", "reach_pose"):
+        raise ConfigError(f"experiment.name must be reach, reach_pose or drive, got {name!r}")
     return name
 
 
@@ -363,7 +394,7 @@ def validate(cfg: DictConfig) -> None:
 
 def _node_of(kind: str, fname: str) -> str:
     """The user's key of an experiment field (for error messages)."""
-    if kind == "reach":
+    if kind in ("reach", "reach_pose"):
         for node, fs in REACH_GROUPS.items():
             if fname in fs:
                 return f"{node}.{REACH_KEYS.get((node, fname), fname)}"
@@ -372,11 +403,11 @@ def _node_of(kind: str, fname: str) -> str:
 
 def _config_error(kind: str, e: Exception) -> ConfigError:
     msg = str(e)
-    m = re.search(r"(?:ReachConfig|DriveConfig)\.(\w+)", msg)
+    m = re.search(r"(?:ReachConfig|DriveConfig|PoseConfig)\.(\w+)", msg)
     where = _node_of(kind, m.group(1)) if m else ("experiment" if kind == "drive" else "config")
-    m2 = re.search(r"LWPRConfig\.(\w+)", msg)
+    m2 = re.search(r"(LWPRConfig|MLPConfig)\.(\w+)", msg)
     if m2 and (not m or m.group(1) in HOISTED):
-        where = f"lwpr.{m2.group(1)}"
+        where = f"{'lwpr' if m2.group(1) == 'LWPRConfig' else 'mlp'}.{m2.group(2)}"
     return ConfigError(f"{where}: {msg}")
 
 
@@ -386,11 +417,13 @@ def experiment_data(cfg: DictConfig) -> Dict[str, Any]:
     drop = {n for (k, node), ex in EXTRAS.items() if k == kind and node == "experiment"
             for n, _, _, _ in ex}
     data = {k: v for k, v in _plain(cfg.experiment).items() if k not in drop}
-    if kind == "reach":
+    if kind in ("reach", "reach_pose"):
         for node, fs in REACH_GROUPS.items():
             got = _plain(cfg[node])
             for fname in fs:
                 data[fname] = got[REACH_KEYS.get((node, fname), fname)]
+    if kind == "drive" and cfg.get("learner") is not None:
+        data["learner"] = cfg.learner.name  # the learner group, as for reaching
     for node in HOISTED:
         data[node] = _plain(cfg[node])
     return data
@@ -435,35 +468,89 @@ def run_keys(seed: int, first_run: int, runs: int):
 # Modules that only read or write results: editing them does not invalidate finished jobs.
 _OUTSIDE = ("app.py", "results.py", "stats.py", "plots.py", "__main__.py", "report",
             os.path.join("drive", "plots.py"), os.path.join("drive", "metrics.py"))
+# The module that computes each experiment's numbers; its code is what it imports of jlearn.
+_ENTRY = {"reach": "reach.py", "drive": os.path.join("drive", "scenario.py"),
+          "reach_pose": "reach_pose.py"}
 
 
-def code_hash() -> str:
-    """sha256 of jlearn's experiment code (every other .py, and the MJCF models)."""
+def _jlearn_imports(root: str, rel: str) -> list:
+    """The jlearn source files that the file `rel` (relative to the package root) imports."""
+    import ast
+
+    pkg = rel.replace(os.sep, ".")[:-3].split(".")[:-1]  # the file's package, below jlearn
+    if rel.endswith("__init__.py"):
+        pkg = rel.replace(os.sep, ".").split(".")[:-2]
+    with open(os.path.join(root, rel), "rb") as fh:
+        tree = ast.parse(fh.read(), filename=rel)
+    names = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names += [a.name.split(".")[1:] for a in node.names if a.name.split(".")[0] == "jlearn"]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg[:len(pkg) - node.level + 1] + (node.module.split(".") if node.module else [])
+            elif node.module and node.module.split(".")[0] == "jlearn":
+                base = node.module.split(".")[1:]
+            else:
+                continue
+            names.append(base)
+            names += [base + [a.name] for a in node.names]
+    found = []
+    for parts in names:
+        for cand in (os.path.join(*parts, "__init__.py") if parts else "__init__.py",
+                     os.path.join(*parts) + ".py" if parts else None):
+            if cand and os.path.isfile(os.path.join(root, cand)):
+                found.append(cand)
+        for i in range(1, len(parts)):  # a package's __init__ runs on import of its module
+            init = os.path.join(*parts[:i], "__init__.py")
+            if os.path.isfile(os.path.join(root, init)):
+                found.append(init)
+    return found
+
+
+def code_files(kind: str, arm: str | None = None) -> list:
+    """The files of jlearn that determine experiment `kind`'s numbers: its module, what it
+    imports of jlearn (transitively, results I/O and reports left out), and, where the arm
+    module is among them, the MJCF model of `arm` (every packaged model for None)."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    if kind not in _ENTRY:
+        raise ValueError(f"experiment {kind!r}: no entry module (known: {sorted(_ENTRY)})")
+    seen, todo = set(), [_ENTRY[kind], "__init__.py"]
+    while todo:
+        rel = todo.pop()
+        if rel in seen or rel in _OUTSIDE or rel.split(os.sep)[0] in _OUTSIDE:
+            continue
+        seen.add(rel)
+        todo += _jlearn_imports(root, rel)
+    if "arm.py" in seen:
+        models = os.path.join(root, "models")
+        seen |= {os.path.join("models", f) for f in os.listdir(models)
+                 if f.endswith(".xml") and (arm is None or f == f"{arm}.xml")}
+    return sorted(seen)
+
+
+def code_hash(kind: str, arm: str | None = None) -> str:
+    """sha256 of the code that determines experiment `kind`'s numbers (`code_files`)."""
     import hashlib
 
     root = os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
-    for d, dirs, files in sorted(os.walk(root)):
-        dirs.sort()
-        for f in sorted(files):
-            p = os.path.join(d, f)
-            rel = os.path.relpath(p, root)
-            if rel in _OUTSIDE or rel.split(os.sep)[0] in _OUTSIDE:
-                continue
-            if f.endswith(".py") or f.endswith(".xml"):
-                h.update(rel.encode())
-                with open(p, "rb") as fh:
-                    h.update(fh.read())
+    for rel in code_files(kind, arm):
+        h.update(rel.encode())
+        with open(os.path.join(root, rel), "rb") as fh:
+            h.update(fh.read())
     return h.hexdigest()[:16]
 
 
 def signature(cfg: DictConfig) -> Dict[str, Any]:
     """What determines a job's numbers: its experiment's config nodes and the code."""
     c = OmegaConf.to_container(cfg, resolve=False)
-    nodes = ("experiment", "lwpr") if c.get("experiment", {}).get("name") == "drive" else (
-        "experiment", "method", "arm", "lwpr", "noise")
+    nodes = ("experiment", "learner", "lwpr", "mlp") if c.get("experiment", {}).get(
+        "name") == "drive" else (
+        "experiment", "method", "arm", "learner", "lwpr", "mlp", "noise")
     sig = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in nodes if k in c}
-    sig["code"] = code_hash()
+    arm = c.get("arm", {}).get("name") if isinstance(c.get("arm"), dict) else None
+    sig["code"] = code_hash(_kind(cfg), arm)
     return json.loads(json.dumps(sig, default=str))
 
 
@@ -635,6 +722,58 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     return {"skipped": False, "path": path, "elapsed_s": elapsed}
 
 
+def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
+    """One pose job: all runs x noise levels of one method in one `reach_pose.run_batch` call;
+    its arrays are checked by jlearn.report.pose."""
+    from jlearn import reach_pose
+    from jlearn.report import pose as pose_report
+
+    pcfg = experiment_config(cfg)
+    sig = signature(cfg)
+    path = os.path.join(out_dir, RESULTS_FILE)
+    e = cfg.experiment
+    expect = pose_report.expect_of(pcfg, len(cfg.noise.levels), int(e.runs))
+    label = cfg.method.name
+    if cfg.resume and os.path.exists(path):
+        try:
+            pose_report.validate(path, sig, expect)
+            log(f"{label}: finished results in {path}, skipped")
+            return {"skipped": True, "path": path}
+        except results.ResultsError as err:
+            log(f"{label}: redoing the job: {err}")
+    import jax
+
+    keys, ids = run_keys(e.seed, e.first_run, e.runs)
+    sigmas = np.asarray(cfg.noise.levels, dtype=float)
+    bar, progress = _progress_bar(f"{label} targets", cfg.progress)
+    t0 = time.time()
+    res = reach_pose.run_batch(pcfg, keys, sigmas, progress=progress if cfg.progress else None)
+    arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
+    elapsed = time.time() - t0
+    bar.close()
+    meta = {
+        "experiment": "reach_pose", "sweep_name": cfg.sweep_name, "label": label,
+        "tag": job_tag(), "method": pcfg.method, "jacobian": pcfg.jacobian,
+        "precision": pcfg.precision, "sigmas": sigmas.tolist(),
+        "noise_labels": list(cfg.noise.labels), "run_ids": ids.tolist(), "seed": int(e.seed),
+        "n_targets": expect["T"], "n_joints": expect["n"], "max_moves": expect["max_moves"],
+        "tol": expect["tol"], "tol_angle": expect["tol_angle"],
+        "oracle_iterations": expect["oracle_iterations"], "signature": sig,
+        "config": _asdict(pcfg), "elapsed_s": elapsed, "jax_version": jax.__version__,
+        "backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    problems = pose_report.check(arrays, expect)
+    if problems:
+        raise RuntimeError(f"{label}: the run's arrays fail their checks: {'; '.join(problems)}")
+    os.makedirs(out_dir, exist_ok=True)
+    results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
+    results.save(path, arrays, meta)
+    log(f"{label}: {arrays['moves'].shape[1]} runs x {len(sigmas)} noise levels, mean movements "
+        f"per target {arrays['moves'].mean():.2f}, {elapsed:.1f} s -> {path}")
+    return {"skipped": False, "path": path, "elapsed_s": elapsed}
+
+
 def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     """The driving scenario, seeds vmapped: frame records -> drive_raw.npz, then its tables
     and figures (jlearn.report.drive)."""
@@ -666,6 +805,8 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "experiment": "drive", "sweep_name": cfg.sweep_name, "signature": sig,
         "seeds": int(e.seeds), "seed": int(e.seed), "frames": res["frames"],
         "config": _asdict(dcfg), "lwpr_config": _asdict(res["lwpr_cfg"]), "info": res["info"],
+        "learner_config": _asdict(res["learner_cfg"]), "seed_ids": res["seed_ids"],
+        "world_facts": res["world_facts"],
         "timing": res["timing"], "lane_widths": res["lane_widths"], "elapsed_s": elapsed,
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -692,6 +833,8 @@ def run_job(cfg: DictConfig) -> Dict[str, Any]:
 
     try:
         with job_lock(out_dir, float(cfg.lock_timeout)):
+            if kind == "reach_pose":
+                return run_reach_pose(cfg, out_dir)
             return run_reach(cfg, out_dir) if kind == "reach" else run_drive(cfg, out_dir)
     except filelock.Timeout:
         log(f"{out_dir}: another process still holds it after {cfg.lock_timeout} s; skipped")
@@ -790,7 +933,19 @@ class JLearnCallback(Callback):
 
     @staticmethod
     def _report(config: DictConfig, root: str, job_dirs: List[str]) -> None:
-        if not config.report.enabled or config.experiment.name != "reach":
+        if not config.report.enabled or config.experiment.name not in ("reach", "reach_pose"):
+            return
+        if config.experiment.name == "reach_pose":
+            from jlearn.report import pose as pose_report
+
+            out = os.path.join(root, "report")
+            try:
+                pose_report.build([os.path.join(d, RESULTS_FILE) for d in job_dirs], out,
+                                  last_n=config.report.last_n, n_boot=config.report.n_boot,
+                                  plots=config.report.plots, command=_command())
+            except Exception as e:
+                raise SystemExit(f"jlearn: report failed: {e}") from None
+            log(f"report of {len(job_dirs)} job(s): {os.path.join(out, 'report.md')}")
             return
         from jlearn import report
 

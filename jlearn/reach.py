@@ -10,7 +10,9 @@ cap is hit. `run_batch` runs seeds x noise levels as one batch (sigma
 traced), its movement loop driven from the host in compiled chunks, and
 spreads the run axis over all local devices when there are several. A run
 computes in `ReachConfig.precision` (float64 by default) whatever the
-caller's x64 flag.
+caller's x64 flag. The learnt model is reached through the learner
+interface only (jlearn.learner, docs/learners.md): `ReachConfig.learner`
+picks LWPR (the chapter's) or an online MLP.
 """
 
 from __future__ import annotations
@@ -27,10 +29,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jlearn import arm as arm_lib
+from jlearn import learner as learner_lib
 from jlearn import lm
 from jlearn import lwpr
+from jlearn import mlp
 
 METHODS = ("lm", "naive", "integrated")
+LEARNERS = ("lwpr", "mlp")
 JACOBIANS = ("hybrid", "hybrid_once", "model", "broyden", "true")
 DAMPINGS = ("diag", "levenberg")
 
@@ -52,6 +57,17 @@ def _as_tuple(v):
     return tuple(float(e) for e in v)
 
 
+def _nested_value(default, v):
+    """A nested config's value as Hydra hands it: a sequence becomes a tuple,
+    of ints where the default is a tuple of ints (layer widths), else of
+    floats (scales)."""
+    if isinstance(v, (str, bytes)) or not isinstance(v, Sequence):
+        return v
+    if isinstance(default, tuple) and default and all(isinstance(e, int) for e in default):
+        return tuple(int(e) if float(e).is_integer() else e for e in v)
+    return _as_tuple(v)
+
+
 PRECISIONS = ("float64", "float32")
 WRAPS = arm_lib.WRAPS
 
@@ -68,7 +84,7 @@ def _n_joints(a) -> int:
     return int(a.n_joints) if hasattr(a, "n_joints") else int(arm_lib.n_joints(a))
 
 
-N_IN = 2  # LWPR input: the measured tip position (x, y)
+N_IN = 2  # the learner's input: the measured tip position (x, y)
 
 
 def experiment_lwpr(n_out: int = 3) -> lwpr.LWPRConfig:
@@ -82,10 +98,31 @@ def experiment_lwpr(n_out: int = 3) -> lwpr.LWPRConfig:
         diag_only=True, meta=False, norm_in=15.0, norm_out=1.0, update_D=True)
 
 
+def experiment_mlp(n_out: int = 3) -> mlp.MLPConfig:
+    """The experiment's MLP settings (docs/learners.md, "The MLP in the reaching
+    experiment").
+
+    The same input and output as LWPR (norm_in 15 dm, norm_out 1) and the
+    readiness width of a fresh LWPR RF (radius 0.05, init_D = 400), so that
+    w_cut and cutoff keep their meaning. A narrower network and ensemble
+    than the library's default (32 x 32 tanh, 2 members; 4 Adam steps per
+    movement on minibatches of 32 from a window of 1024): at about a quarter
+    of the default's cost it still learns, which lets a 100-run comparison
+    run on a CPU.
+    """
+    return mlp.MLPConfig(
+        n_in=N_IN, n_out=n_out, hidden=(32, 32), activation="tanh", optimizer="adam",
+        learning_rate=3e-3, steps_per_sample=4, window=1024, batch=32, ensemble=2,
+        norm_in=15.0, norm_out=1.0, radius=0.05)
+
+
 # Exploration packs RFs densely around the targets: tens of them take part
 # in an update, where computing every slot is faster than gathering them
 # (benchmarks/reach_sweep.py).
 LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
+
+# Nested learner configs: field -> (class, the experiment's defaults of n_out).
+_NESTED = {"lwpr": (lwpr.LWPRConfig, experiment_lwpr), "mlp": (mlp.MLPConfig, experiment_mlp)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,10 +130,13 @@ class ReachConfig:
     """Static configuration of one reaching run (docs/reach-protocol.md).
 
     Every protocol value is a field with the document's default. Distances
-    in dm, angles of joints in rad, cluster directions in degrees. `lwpr`
-    is the learner's configuration (an LWPRConfig, or a mapping of its
-    fields over the experiment's defaults); its n_in and n_out are set
-    from the task (2 inputs, one output per joint of the arm).
+    in dm, angles of joints in rad, cluster directions in degrees.
+    `learner` picks the learnt model: "lwpr" (the chapter's) or "mlp" (an
+    online network, docs/learners.md). `lwpr` and `mlp` are their
+    configurations (an LWPRConfig / MLPConfig, or a mapping of its fields
+    over the experiment's defaults); their n_in and n_out are set from the
+    task (2 inputs, one output per joint of the arm). `w_cut` and `cutoff`
+    are thresholds on the learner's readiness (eq. 7) for either learner.
     """
 
     method: str = "integrated"  # lm | naive | integrated
@@ -108,7 +148,7 @@ class ReachConfig:
     fd_h: float = 0.2  # forward-difference probe step (rad)
     lam0: float = 1.0  # initial LM damping of every target
     w_cut: float = 0.2  # activation the model must reach to predict (eq. 7)
-    cutoff: float = 0.001  # LWPR prediction / Jacobian cutoff
+    cutoff: float = 0.001  # LWPR prediction / Jacobian cutoff; readiness that has a Jacobian
     fd_lam_reset: bool = False  # hybrid variants: restart lambda at lam0 with each FD estimate
     ascent_steps: int = 8  # bounded ascent steps of eq. 6-7
     bisect_steps: int = 8  # bisection steps onto the w_cut level set
@@ -122,8 +162,10 @@ class ReachConfig:
     cluster_jitter: float = 10.0  # per-run jitter of a centre's angle (+- deg)
     disc_radius: float = 0.6  # points uniform in this disc around a centre
     n_per_cluster: int = 50
-    # LWPR (input: measured tip position; output: joint angles).
+    # The learner (input: measured tip position; output: joint angles).
+    learner: str = "lwpr"  # lwpr | mlp
     lwpr: lwpr.LWPRConfig = dataclasses.field(default_factory=experiment_lwpr)
+    mlp: mlp.MLPConfig = dataclasses.field(default_factory=experiment_mlp)
     # The arm.
     arm: str = "planar3"
     limits: Any = None  # None: no joint clipped; else passed to arm.load
@@ -148,6 +190,8 @@ class ReachConfig:
             bad("precision", f"unknown precision, expected one of {PRECISIONS}")
         if self.wrap not in WRAPS:
             bad("wrap", f"unknown joint wrapping, expected one of {WRAPS}")
+        if self.learner not in LEARNERS:
+            bad("learner", f"unknown learner, expected one of {LEARNERS}")
         for f in ("tol", "fd_h", "lam0"):
             v = getattr(self, f)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -158,6 +202,8 @@ class ReachConfig:
                 bad(f, "must be a finite number >= 0")
         if not (0 < self.w_cut < 1):
             bad("w_cut", "must lie in (0, 1)")
+        if not self.cutoff < 1:
+            bad("cutoff", "must lie in [0, 1)")
         for f, lo in (("max_moves", 1), ("n_per_cluster", 1), ("n_init", 0),
                       ("ascent_steps", 0), ("bisect_steps", 0)):
             v = getattr(self, f)
@@ -179,24 +225,31 @@ class ReachConfig:
         if far > reach:
             bad("cluster_radius", f"with disc_radius={self.disc_radius} puts targets up to {far} dm "
                 f"from the base, outside the arm's reach of {reach} dm")
-        lc = self.lwpr
+        for name, (cls, defaults) in _NESTED.items():
+            object.__setattr__(self, name, self._nested(name, cls, defaults, n))
+
+    def _nested(self, name, cls, defaults, n):
+        """Field `name` as a `cls` with the task's n_in and n_out (a mapping:
+        its fields over the experiment's defaults)."""
+        lc = getattr(self, name)
         if isinstance(lc, Mapping):  # e.g. Hydra's group: fields over the experiment's defaults
             kw = dict(lc)
             for f, want in (("n_in", N_IN), ("n_out", n)):
                 if f in kw and kw[f] != want:
-                    raise ValueError(f"ReachConfig.lwpr.{f}={kw[f]!r}: the task has {want} "
+                    raise ValueError(f"ReachConfig.{name}.{f}={kw[f]!r}: the task has {want} "
                                      f"({'tip coordinates' if f == 'n_in' else 'joints'})")
-            kw = {k: _as_tuple(v) if isinstance(v, Sequence) and not isinstance(v, str) else v
-                  for k, v in kw.items()}
+            base = defaults(n)
             try:
-                lc = dataclasses.replace(experiment_lwpr(n), **kw)
+                kw = {k: _nested_value(getattr(base, k, None), v) for k, v in kw.items()}
+                lc = dataclasses.replace(base, **kw)
             except (TypeError, ValueError) as e:
-                raise ValueError(f"ReachConfig.lwpr={self.lwpr!r}: {e}") from e
-        elif not isinstance(lc, lwpr.LWPRConfig):
-            bad("lwpr", "must be an LWPRConfig or a mapping of its fields")
+                raise ValueError(f"ReachConfig.{name}={getattr(self, name)!r}: {e}") from e
+        elif not isinstance(lc, cls):
+            raise ValueError(f"ReachConfig.{name}={lc!r}: must be a {cls.__name__} or a mapping "
+                             "of its fields")
         if (lc.n_in, lc.n_out) != (N_IN, n):
             lc = dataclasses.replace(lc, n_in=N_IN, n_out=n)
-        object.__setattr__(self, "lwpr", lc)
+        return lc
 
     @property
     def n_clusters(self) -> int:
@@ -223,6 +276,14 @@ class ReachConfig:
         """The LWPR configuration of this experiment."""
         return self.lwpr
 
+    def learner_config(self):
+        """The static config of the learner interface (jlearn.learner) that
+        the protocol calls: LWPR with this experiment's cutoff and execution,
+        or the MLP."""
+        if self.learner == "mlp":
+            return self.mlp
+        return learner_lib.LWPRLearner(self.lwpr, self.cutoff, LWPR_EXECUTION)
+
 
 class ReachResult(NamedTuple):
     """Per target t = 0..T-1 in visiting order (leading (S, R) from run_batch)."""
@@ -231,11 +292,11 @@ class ReachResult(NamedTuple):
     error: jax.Array  # final measured error |x_d - x_meas| (dm)
     true_error: jax.Array  # final noise-free error |x_d - fk(q)|
     reached: jax.Array  # bool: error <= tol
-    n_updates: jax.Array  # int32: LWPR updates so far (initial set included)
-    n_rfs: jax.Array  # int32: RFs over all outputs after the target
+    n_updates: jax.Array  # int32: model updates so far (initial set included)
+    n_rfs: jax.Array  # int32: learner.size after the target (LWPR: RFs over all outputs; MLP: stored samples)
     targets: jax.Array  # (T, 2) desired positions
     cluster: jax.Array  # int32 cluster of each target
-    n_overflow: jax.Array  # per run: RFs LWPR wanted but had no slot for
+    n_overflow: jax.Array  # per run: learner.overflow (LWPR: RFs wanted without a free slot; MLP: samples evicted)
 
 
 class _State(NamedTuple):
@@ -254,7 +315,7 @@ class _State(NamedTuple):
     moves_t: jax.Array  # movements on the current target
     m: jax.Array  # counted movements of the run (indexes the noise)
     n_upd: jax.Array
-    model: Any  # LWPR state (None for lm)
+    model: Any  # the learner's state (None for lm)
     sigma: jax.Array
     k_noise: jax.Array
     targets: jax.Array
@@ -264,7 +325,7 @@ class _State(NamedTuple):
     out_reached: jax.Array
     out_upd: jax.Array
     out_rfs: jax.Array
-    out_overflow: jax.Array  # LWPR's n_overflow when the last target finished
+    out_overflow: jax.Array  # learner.overflow when the last target finished
 
 
 def _float():
@@ -310,8 +371,9 @@ def _wrap_diff(a, dq):
 
 
 def _min_max_logw(lcfg, model, x):
-    """log of min_d max_k w_dk(x) over trustworthy RFs (eq. 7); -inf if none."""
-    return jnp.min(jnp.max(lwpr.log_activations(lcfg, model, x, trusted_only=True), axis=-1))
+    """The learner's log readiness at x: for LWPR log of min_d max_k w_dk(x)
+    over trustworthy RFs (eq. 7); -inf where the model has nothing."""
+    return learner_lib.log_readiness(lcfg, model, x)
 
 
 _UNROLL_ASCENT = True  # straight-line ascent: fewer tiny loops per movement
@@ -320,8 +382,8 @@ _UNROLL_ASCENT = True  # straight-line ascent: fewer tiny loops per movement
 def ascend(cfg: ReachConfig, model, x_d):
     """Initial-solution input x_t of the integrated method (eq. 6-7).
 
-    Ascent in input space on f(x) = min_d max_k log w_dk(x) from x_d until
-    f >= log w_cut. Each step is a gradient step whose length solves the
+    Ascent in input space on the learner's log readiness f(x) (LWPR:
+    min_d max_k log w_dk(x)) from x_d until f >= log w_cut. Each step is a gradient step whose length solves the
     linearised level equation f(x) + s |g|^2 = log w_cut + margin; on a
     Gaussian RF (concave quadratic f) this approaches the level set
     monotonically from outside. After at most ascent_steps steps, bisection
@@ -330,7 +392,7 @@ def ascend(cfg: ReachConfig, model, x_d):
     qualifies, and the last point reached if no step crosses the level
     (or no RF is trustworthy).
     """
-    lcfg = cfg.lwpr_config()
+    lcfg = cfg.learner_config()
     L = jnp.log(jnp.asarray(cfg.w_cut, x_d.dtype))
     aim = L + 0.05
     f = functools.partial(_min_max_logw, lcfg, model)
@@ -398,15 +460,15 @@ def _pinv_tall(G):
 
 
 def _has_jacobian(lcfg, cutoff, model, x):
-    """Whether the model has a Jacobian at x: every output has a trustworthy
-    RF with w > cutoff (the RFs that lwpr.jacobian sums over)."""
-    w = lwpr.activations(lcfg, model, x, trusted_only=True)
-    return jnp.all(jnp.max(w, axis=-1) > cutoff)
+    """Whether the model has a Jacobian at x: readiness > cutoff (LWPR: every
+    output has a trustworthy RF with w > cutoff, the RFs that its Jacobian
+    sums over)."""
+    return learner_lib.readiness(lcfg, model, x) > cutoff
 
 
-def _model_J(lcfg, cutoff, model, x):
+def _model_J(lcfg, model, x):
     """Model Jacobian for LM: J = pinv(G) with G = dq/dx of the learnt IK (so J G = I)."""
-    _, G = lwpr.jacobian(lcfg, model, x, cutoff)
+    _, G = learner_lib.jacobian(lcfg, model, x)
     return _pinv_tall(G)
 
 
@@ -416,24 +478,24 @@ def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
     lm, and naive where the model does not predict at x_d: LM from the current
     configuration and its last measurement (first movement: probe of joint 1;
     if that measurement is already within tol, the first movement re-commands
-    the current configuration). naive where the model predicts (some
-    trustworthy RF of every output has w > w_cut): q0 = LWPR(x_d). integrated:
-    q0 = LWPR(x_t) with x_t from the ascent (eq. 6-7).
+    the current configuration). naive where the model predicts (readiness
+    > w_cut; LWPR: some trustworthy RF of every output has w > w_cut): q0 =
+    model(x_d). integrated: q0 = model(x_t) with x_t from the ascent (eq. 6-7).
     """
     lms = lm.init(q_arm, x_d - x_arm, cfg.lam0)
     here = jnp.sqrt(jnp.sum((x_d - x_arm) ** 2)) <= cfg.tol
     probe0 = jnp.where(here, _INIT, 1).astype(jnp.int32)
     if cfg.method == "lm":
         return probe0, q_arm, lms
-    lcfg = cfg.lwpr_config()
+    lcfg = cfg.learner_config()
     if cfg.method == "naive":
         w = jnp.exp(_min_max_logw(lcfg, model, x_d))
         predicts = w > cfg.w_cut
-        q_pred = arm_lib.wrap(a, lwpr.predict(lcfg, model, x_d, cfg.cutoff)[0])
+        q_pred = arm_lib.wrap(a, learner_lib.predict(lcfg, model, x_d)[0])
         phase = jnp.where(predicts, _INIT, probe0).astype(jnp.int32)
         return phase, jnp.where(predicts, q_pred, q_arm), lms
     x_t = ascend(cfg, model, x_d)
-    q0 = arm_lib.wrap(a, lwpr.predict(lcfg, model, x_t, cfg.cutoff)[0])
+    q0 = arm_lib.wrap(a, learner_lib.predict(lcfg, model, x_t)[0])
     return jnp.asarray(_INIT, jnp.int32), q0, lms
 
 
@@ -450,8 +512,7 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
     k_pre = jax.random.fold_in(k_init, 1)
     targets, _ = make_targets(cfg, k_targets)
     if cfg.learns:
-        lcfg = cfg.lwpr_config()
-        model = lwpr.init(lcfg)
+        model = learner_lib.init(cfg.learner_config(), jax.random.fold_in(key, 3))
     else:
         model = None
     zq = jnp.zeros((n,), dt)
@@ -479,7 +540,7 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     """One arm movement: command, measure, train, LM bookkeeping, maybe next target.
 
     The initial training set goes through the same step (phase PRE: no LM,
-    not counted), so the program holds one copy of the kinematics, the LWPR
+    not counted), so the program holds one copy of the kinematics, the model
     update and the target setup. The setup of the next target (`_start`, with
     the integrated method's ascent) runs only when a target is done.
     """
@@ -538,10 +599,10 @@ def _move(cfg: ReachConfig, s: _State):
     r = x_d - x
     err = jnp.sqrt(jnp.sum(r * r))
 
-    # Every movement trains LWPR in the learning methods: (x_meas, q_cmd).
+    # Every movement trains the model in the learning methods: (x_meas, q_cmd).
     if cfg.learns:
-        lcfg = cfg.lwpr_config()
-        model, _ = lwpr.update(lcfg, s.model, x, q, execution=LWPR_EXECUTION)
+        lcfg = cfg.learner_config()
+        model, _ = learner_lib.update(lcfg, s.model, x, q)
         n_upd = s.n_upd + 1
     else:
         model, n_upd = s.model, s.n_upd
@@ -573,7 +634,7 @@ def _move(cfg: ReachConfig, s: _State):
     else:
         # The model's Jacobian where it has one at x (some trustworthy RF of
         # every output above the cutoff); elsewhere an FD estimate instead.
-        J_new = _model_J(lcfg, cfg.cutoff, model, x)
+        J_new = _model_J(lcfg, model, x)
         has_J = _has_jacobian(lcfg, cfg.cutoff, model, x)
         jk = cfg.jacobian
         if jk == "model":
@@ -607,8 +668,8 @@ def _move(cfg: ReachConfig, s: _State):
     done = ((err <= cfg.tol) | (moves_t >= cfg.max_moves)) & (t < T) & ~is_pre
     rec = lambda buf, v: buf.at[t].set(jnp.where(done, v, buf[jnp.minimum(t, T - 1)]), mode="drop")
     if cfg.learns:
-        n_rfs = jnp.sum(lwpr.num_rfs(model)).astype(jnp.int32)
-        n_over = jnp.sum(model.n_overflow).astype(jnp.int32)
+        n_rfs = learner_lib.size(lcfg, model)
+        n_over = learner_lib.overflow(lcfg, model)
     else:
         n_rfs = n_over = jnp.asarray(0, jnp.int32)
     out = dict(

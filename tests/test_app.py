@@ -23,7 +23,7 @@ reach = pytest.importorskip("jlearn.reach")
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
 SWEEPS = os.path.join(ROOT, "sweeps")
-GROUPS = ("experiment", "arm", "method", "noise", "lwpr")
+GROUPS = ("experiment", "arm", "method", "noise", "lwpr", "learner", "world")
 TINY = ["experiment.cluster_angles=[100,190]", "experiment.n_per_cluster=2",
         "experiment.max_moves=10", "experiment.runs=2", "progress=false"]
 
@@ -100,7 +100,10 @@ def test_every_group_option_composes_and_converts(group):
     assert opts
     for opt in opts:
         # lwpr=drive is the driving experiment's (experiment=drive selects it)
-        extra = ["experiment=drive"] if (group, opt) == ("lwpr", "drive") else []
+        # and arm=kuka_lwr the pose experiment's
+        extra = {("lwpr", "drive"): ["experiment=drive"], ("world", "chapter"): ["experiment=drive"],
+                 ("world", "random"): ["experiment=drive"],
+                 ("arm", "kuka_lwr"): ["experiment=reach_pose"]}.get((group, opt), [])
         cfg = app.experiment_config(_compose([*extra, f"{group}={opt}"]))
         assert dataclasses.is_dataclass(cfg)
 
@@ -120,24 +123,27 @@ def test_launchers_compose(launcher, target):
 
 
 def _field(rc, key):
+    if key == "learner":
+        return rc.learner
     node, name = key.split(".", 1)
-    if node == "lwpr":
-        return getattr(rc.lwpr, name)
+    if node in ("lwpr", "mlp"):
+        return getattr(getattr(rc, node), name)
     return getattr(rc, {"arm.name": "arm"}.get(key, name))
 
 
 @pytest.mark.parametrize("sweep", sorted(f[:-5] for f in os.listdir(SWEEPS)
                                          if f.endswith(".yaml")))
 def test_every_sweep_file_composes_every_job(sweep):
-    """Each job of each named sweep composes and converts to a ReachConfig."""
+    """Each job of each named sweep composes and converts to its experiment's config."""
     c = _compose_sweep(sweep)
+    kind = c.experiment.name
     assert c.sweep_name == sweep.replace("paper_reach", "paper")
-    assert c.hydra.sweep.dir == f"outputs/reach/{c.sweep_name}"
+    assert c.hydra.sweep.dir == f"outputs/{kind}/{c.sweep_name}"
     jobs = _sweep_jobs(dict(c.hydra.sweeper.params))
     assert len(jobs) >= 2
     for job in jobs:
         cj = _compose_sweep(sweep, job)
-        rc = app.to_reach_config(cj)
+        rc = app.to_reach_config(cj) if kind == "reach" else app.experiment_config(cj)
         for o in job:
             key, val = o.split("=", 1)
             if key == "method":
@@ -177,7 +183,7 @@ def test_one_config_source_every_reach_field_reachable():
     for path in _leaves(reach.ReachConfig()):
         node = data
         for part in path.split("."):
-            if path in ("lwpr.n_in", "lwpr.n_out"):
+            if path in ("lwpr.n_in", "lwpr.n_out", "mlp.n_in", "mlp.n_out"):
                 break
             assert part in node, f"{path} has no config key"
             node = node[part]
@@ -234,10 +240,44 @@ def test_method_options(method, kind, jac):
     ("noise.levels=[-0.1]", "noise.levels"), ("noise.labels=[a,b]", "noise.labels"),
     ("lwpr.init_D=0", "lwpr.init_D"), ("report.n_boot=0", "report.n_boot"),
     ("arm.wrap=some", "arm.wrap"), ("experiment.precision=float16", "experiment.precision"),
-    ("experiment.cluster_radius=[6,4]", "experiment.cluster_radius")])
+    ("experiment.cluster_radius=[6,4]", "experiment.cluster_radius"),
+    ("learner.name=svm", "learner.name"), ("mlp.hidden=[0]", "mlp.hidden"),
+    ("mlp.optimizer=lbfgs", "mlp.optimizer"), ("mlp.learning_rate=0", "mlp.learning_rate")])
 def test_range_checks_name_the_key(override, where):
     with pytest.raises(app.ConfigError, match=where.replace(".", r"\.")):
         app.experiment_config(_compose([override]))
+
+
+def test_learner_group_picks_the_model_and_mlp_holds_its_settings():
+    """learner=lwpr|mlp chooses ReachConfig.learner; mlp.* are MLPConfig's fields over the
+    experiment's defaults (n_in, n_out from the task); both are in the job's signature."""
+    c = _compose()
+    assert c.learner.name == "lwpr" and "n_in" not in c.mlp and "n_out" not in c.mlp
+    rc = app.to_reach_config(c)
+    assert rc.learner == "lwpr" and rc.mlp == reach.experiment_mlp(3)
+    rc = app.to_reach_config(_compose(["learner=mlp", "mlp.hidden=[16,8]", "mlp.window=256",
+                                       "method=integrated", "noise=high", "experiment.runs=5"]))
+    assert rc.learner == "mlp" and rc.mlp.hidden == (16, 8) and rc.mlp.window == 256
+    assert (rc.mlp.n_in, rc.mlp.n_out) == (2, 3) and rc.learner_config() is rc.mlp
+    s = app.signature(c)
+    assert s["learner"] == {"name": "lwpr"} and s["mlp"]["window"] == reach.experiment_mlp().window
+    assert app.signature(_compose(["learner=mlp"])) != s
+    assert app.signature(_compose(["mlp.steps_per_sample=2"])) != s
+    with pytest.raises(Exception, match="learner/svm"):
+        _compose(["learner=svm"])
+    with pytest.raises(Exception, match="mlp.n_in"):
+        _compose(["mlp.n_in=3"])
+
+
+def test_learners_sweep_is_methods_by_learners_at_100_runs():
+    c = _compose_sweep("learners_reach")
+    jobs = _sweep_jobs(dict(c.hydra.sweeper.params))
+    assert sorted(jobs) == sorted((f"method={m}", f"learner={ln}") for m in ("naive", "integrated")
+                                  for ln in ("lwpr", "mlp"))
+    assert c.experiment.runs == 100 and list(c.noise.levels) == [0.005, 0.03, 0.06]
+    rcs = [app.to_reach_config(_compose_sweep("learners_reach", list(j))) for j in jobs]
+    assert {(r.method, r.learner) for r in rcs} == {(m, ln) for m in ("naive", "integrated")
+                                                    for ln in ("lwpr", "mlp")}
 
 
 def _cli(*args, timeout=180):
@@ -297,7 +337,7 @@ def test_signature_is_config_and_code(monkeypatch):
     for o in ("experiment.tol=0.2", "method=naive", "arm.wrap=first", "lwpr.init_D=800",
               "experiment.precision=float32"):
         assert app.signature(_compose([o])) != s, o
-    monkeypatch.setattr(app, "code_hash", lambda: "edited")
+    monkeypatch.setattr(app, "code_hash", lambda kind, arm=None: "edited")
     assert app.signature(_compose()) != s
 
 
@@ -521,3 +561,18 @@ def test_layers_nothing_imports_app():
     for proto in (os.path.join(pkg, "reach.py"), os.path.join(pkg, "drive", "scenario.py")):
         src = open(proto).read()
         assert "savefig" not in src and "np.savez" not in src and "open(" not in src, proto
+
+
+def test_code_files_follow_each_experiments_imports():
+    reach, drive = app.code_files("reach"), app.code_files("drive")
+    for f in ("reach.py", "lm.py", "arm.py", "lwpr/rule.py", "lwpr/engine.py", "models/planar3.xml"):
+        assert f in reach, f
+    for f in ("drive/scenario.py", "drive/camera.py", "gist.py", "pca.py", "lwpr/rule.py"):
+        assert f in drive, f
+    assert "reach.py" not in drive and "drive/scenario.py" not in reach
+    assert not any(f.startswith("report") or f in ("app.py", "results.py") for f in reach + drive)
+    assert app.code_hash("reach") != app.code_hash("drive")
+    assert app.code_files("reach", "planar3") == [f for f in reach if not f.endswith(
+        ".xml") or f == "models/planar3.xml"]
+    with pytest.raises(ValueError, match="'nope'"):
+        app.code_files("nope")

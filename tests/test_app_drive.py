@@ -54,12 +54,16 @@ def test_every_driveconfig_field_is_reachable():
     c = _compose(["experiment=drive"])
     d = scenario.DriveConfig()
     for path in _paths(d):
-        if path.startswith("lwpr."):
-            node, part = c.lwpr, path.split(".", 1)[1]
-            if part in app.DERIVED["lwpr"]:
+        top = path.split(".", 1)[0]
+        if top in ("lwpr", "mlp"):
+            node, part = c[top], path.split(".", 1)[1]
+            if part in app.DERIVED[top]:
                 assert part not in node
                 continue
-            assert part in node, f"lwpr.{part} missing"
+            assert part in node, f"{top}.{part} missing"
+            continue
+        if path == "learner":
+            assert c.learner.name == d.learner
             continue
         node = c.experiment
         for part in path.split("."):
@@ -85,6 +89,40 @@ def test_bad_drive_values():
         _compose(["experiment=drive", "lwpr.max_rfs=many"])
 
 
+def test_world_and_learner_choices_convert():
+    r = app.to_drive_config(_compose(["experiment=drive", "world=random"]))
+    assert r.random_worlds and r.world == scenario.DriveConfig(
+        world=scenario._worlds.WorldRanges(world="random")).world
+    assert not app.to_drive_config(_compose(["experiment=drive", "world=chapter"])).random_worlds
+    c = _compose(["experiment=drive", "world=random", "experiment.world.lane_width=[0.45,0.5]",
+                  "experiment.seeds=4"])
+    assert app.to_drive_config(c).world.lane_width == (0.45, 0.5) and c.experiment.seeds == 4
+    study = _compose(["experiment=drive", "world=random", "experiment.seeds=100",
+                      "sweep_name=seeds_100"], hydra=True)
+    assert app.to_drive_config(study).random_worlds and study.experiment.seeds == 100
+    assert study.hydra.mode.name == "RUN" and study.hydra.run.dir.startswith(
+        "outputs/drive/seeds_100/")
+    m = app.to_drive_config(_compose(["experiment=drive", "learner=mlp", "mlp.hidden=[32]"]))
+    assert m.learner == "mlp" and m.mlp.hidden == (32,) and m.mlp.n_in == m.pca_dim
+    assert m.mlp == dataclasses.replace(scenario.drive_mlp(), hidden=(32,))
+    assert app.to_drive_config(_compose(["experiment=drive"])).learner == "lwpr"
+    assert app.signature(_compose(["experiment=drive", "learner=mlp"])) != app.signature(
+        _compose(["experiment=drive"]))
+
+
+def test_bad_world_learner_and_seed_values():
+    with pytest.raises(Exception, match="world/moon"):
+        _compose(["experiment=drive", "world=moon"])
+    with pytest.raises(app.ConfigError, match="WorldRanges.world='moon'"):
+        app.to_drive_config(_compose(["experiment=drive", "experiment.world.world=moon"]))
+    with pytest.raises(Exception, match="learner/gp"):
+        _compose(["experiment=drive", "learner=gp"])
+    with pytest.raises(app.ConfigError, match="DriveConfig.learner='gp'"):
+        app.to_drive_config(_compose(["experiment=drive", "learner.name=gp"]))
+    with pytest.raises(app.ConfigError, match="experiment.seeds"):
+        app.validate(_compose(["experiment=drive", "world=random", "experiment.seeds=0"]))
+
+
 def _fake_records(cfg, seeds):
     frames = scenario.phase_frames(cfg)
     recs = {}
@@ -108,8 +146,10 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
         recs, frames = _fake_records(cfg, seeds)
         rows = scenario.phase_tables(cfg, recs, {"demo": 0.5})
         return dict(records=recs, rows=rows, mean_rows=scenario.mean_rows(rows, cfg),
-                    lane_widths={"demo": 0.5}, lwpr_cfg=cfg.lwpr, info={"init_D": 1.0},
-                    timing={"total": 0.0}, seeds=seeds, frames=frames)
+                    lane_widths={"demo": 0.5}, lwpr_cfg=cfg.lwpr,
+                    learner_cfg=scenario.learner_config(cfg, cfg.lwpr), info={"init_D": 1.0},
+                    timing={"total": 0.0}, seeds=seeds, frames=frames,
+                    seed_ids=list(range(seeds)), world_facts=None)
 
     monkeypatch.setattr(scenario, "run_experiment", fake_run_experiment)
     c = _compose([*SHORT, "experiment.seeds=2"])
@@ -117,7 +157,7 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
     r = app.run_drive(c, out)
     assert not r["skipped"] and calls[0][1] == 2 and calls[0][0].pca_dim == 32
     for f in ("drive_raw.npz", "metrics.md", "metrics.csv", "run.json", "trajectories.png",
-              "steering.png", app.CONFIG_FILE):
+              "steering.png", "distributions.png", "claims.md", "claims.csv", app.CONFIG_FILE):
         assert os.path.getsize(os.path.join(out, f)) > 0, f
     arrays, meta = results.validate(os.path.join(out, results.DRIVE_FILE))
     assert meta["signature"]["experiment"]["pca_dim"] == 32 and meta["seeds"] == 2

@@ -101,7 +101,7 @@ def test_rerun_resumes_and_reports_again(basic, cache):
     # the signature holds a hash of the experiment code: restamp it in case a file of the
     # working tree changed since the sweep ran
     for arrays, meta, p in jobs_of(d).values():
-        meta["signature"]["code"] = app.code_hash()
+        meta["signature"]["code"] = app.code_hash("reach", "planar3")
         results.save(p, arrays, meta)
     before = {k: os.stat(v[2]).st_mtime_ns for k, v in jobs_of(d).items()}
     r = run_cli(d, cache)

@@ -155,7 +155,7 @@ REF_CASES = ["1d", "cross_full_meta", "cross_diag_meta_bisquare_prune", "cross_p
              "4d_proj", "4d_proj_cap"]
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "25d" else n
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in ("25d", "4d_proj") else n
                                   for n in REF_CASES])
 def test_matches_reference(name):
     cfg, ref, ref_pred, st, pred, Xt = _run_case(name)
@@ -394,7 +394,7 @@ def test_vmap_equals_separate_runs():
     assert len(set(ks)) > 1  # the 16 models differ
 
 
-@pytest.mark.parametrize("name", ["cross_full_meta", "map3_norm"])
+@pytest.mark.parametrize("name", ["cross_full_meta", pytest.param("map3_norm", marks=pytest.mark.slow)])
 def test_learn_chunk_equals_every_slot(name):
     """Gathering the participating RFs in chunks of 1 or 3 (many rounds per
     sample), with a first round sized to them (chunk_buckets) or not, gives
@@ -412,7 +412,7 @@ def test_learn_chunk_equals_every_slot(name):
         assert rel(pc, pd) < 1e-12
 
 
-@pytest.mark.parametrize("pool", ["joined", pytest.param("separate", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("pool", [pytest.param(p, marks=pytest.mark.slow) for p in ("joined", "separate")])
 def test_batch_pool_equals_single_runs(pool):
     """Under vmap the models' rounds differ (chunks of 3, first-round sizes
     1, 2, 3). With the batch's slots joined into one pool or each model on
@@ -810,6 +810,7 @@ def _huge_runs(dt):
     return st, p, after, conf
 
 
+@pytest.mark.slow
 def test_huge_sample_leaves_no_nan():
     """y = 1e30 in float32 squares past the float32 range: such a sample is
     skipped (counted) instead of leaving inf/NaN statistics and a NaN

@@ -12,6 +12,7 @@ compiles stay short.
 import dataclasses
 import functools
 import logging
+import os
 
 import jax
 import jax.numpy as jnp
@@ -202,6 +203,7 @@ def test_run_equals_its_batch_lane_in_float64():
         np.testing.assert_array_equal(a, c)
 
 
+@pytest.mark.slow
 def test_precision_decides_the_dtype_whatever_the_x64_flag():
     cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=8, precision="float32")
     assert cfg.arm_model().dtype == "float32" and cfg.dtype == jnp.float32
@@ -358,6 +360,24 @@ def test_batch_shapes_and_invariants(learnt):
     np.testing.assert_array_equal(r.targets[0], r.targets[1])
 
 
+GOLDEN = os.path.join(os.path.dirname(__file__), "data", "reach_lwpr_golden.npz")
+
+
+def test_lwpr_through_the_learner_interface_keeps_its_numbers(learnt):
+    """The protocol calls jlearn.learner only; with learner=lwpr every array of these runs
+    equals the one recorded from the protocol that called jlearn.lwpr directly
+    (tests/data/reach_lwpr_golden.npz, this config, keys and sigmas)."""
+    cfg, r = learnt
+    assert cfg.learner == "lwpr"
+    want = np.load(GOLDEN)
+    for name in reach.ReachResult._fields:
+        got, ref = np.asarray(getattr(r, name)), want[f"{cfg.method}/{name}"]
+        if got.dtype.kind == "f":  # another CPU's XLA code may round the last bits otherwise
+            np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12, err_msg=name)
+        else:
+            np.testing.assert_array_equal(got, ref, err_msg=name)
+
+
 def test_learning_methods_need_fewer_moves_on_late_visits(learnt):
     cfg, r = learnt
     per_visit = r.moves.reshape(r.moves.shape[:2] + (cfg.n_per_cluster, cfg.n_clusters)).mean(axis=(1, 3))
@@ -366,7 +386,7 @@ def test_learning_methods_need_fewer_moves_on_late_visits(learnt):
     assert np.all(last < 8), last
 
 
-@pytest.mark.parametrize("jk", ["true", "model", "broyden"])
+@pytest.mark.parametrize("jk", ["model"] + [pytest.param(j, marks=pytest.mark.slow) for j in ("true", "broyden")])
 def test_integrated_jacobian_variants(jk):
     cfg = reach.ReachConfig(method="integrated", jacobian=jk, n_per_cluster=2, max_moves=25, lwpr=dict(max_rfs=32))
     r = reach.run(cfg, jax.random.PRNGKey(1), 0.005)
@@ -383,6 +403,7 @@ def _batch_compile(msg):
     return any(f in msg for f in ("_batch_init", "_advance", "_batch_result"))
 
 
+@pytest.mark.slow
 def test_sigma_is_traced_no_recompile(caplog):
     cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=10)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
@@ -449,7 +470,7 @@ def _fitted_model(cfg):
 def test_ascent_reaches_the_w_cut_level_set():
     cfg = reach.ReachConfig()
     lc, model, X = _fitted_model(cfg)
-    f = lambda x: float(reach._min_max_logw(lc, model, jnp.asarray(x)))
+    f = lambda x: float(reach._min_max_logw(cfg.learner_config(), model, jnp.asarray(x)))
     L = np.log(cfg.w_cut)
     asc = jax.jit(functools.partial(reach.ascend, cfg))
     for xd in ([-4.0, 2.0], [5.0, -3.0], X.mean(0) + [3.0, 0.0]):
@@ -514,6 +535,14 @@ def test_config_is_hashable_and_derives_lwpr():
     (dict(precision="float16"), "precision"),
     (dict(wrap="none"), "wrap"),
     (dict(arm="no_such_arm"), "arm"),
+    (dict(learner="svm"), "learner"),
+    (dict(learner="mlp", mlp=dict(hidden=(0,))), "hidden"),
+    (dict(mlp=dict(hidden=(16.5,))), "hidden"),
+    (dict(mlp=dict(optimizer="lbfgs")), "optimizer"),
+    (dict(mlp=dict(n_out=2)), "mlp.n_out"),
+    (dict(mlp=dict(n_in=3)), "mlp.n_in"),
+    (dict(mlp=3), "mlp"),
+    (dict(cutoff=1.0), "cutoff"),
 ])
 def test_bad_config_raises(kw, field):
     with pytest.raises(ValueError, match=field):

@@ -309,7 +309,29 @@ def test_training_only_while_manual(small_run):
     alone = small_run["phases"]["alone"]
     np.testing.assert_array_equal(demo["trained"], demo["mode"] != A)
     assert not alone["trained"].any()
-    assert int(small_run["lwpr_state"].n_updates) == int(demo["trained"].sum())
+    assert int(small_run["learner_state"].n_updates) == int(demo["trained"].sum())
+
+
+# The metric rows of small_run as the scenario gave them before it called the learner
+# interface (lwpr.predict / activations / update directly): learner="lwpr" on the chapter's
+# world must give the same numbers. (phase, demo_s, demo_corners, interventions, clean_laps,
+# ct_mean_lw, ct_max_lw, steer_rms, n_rfs)
+SMALL_ROWS_LWPR = [
+    ["demo", 17.3, 6, 0, 1, 0.046084439109099096, 0.08421921730041504, 0.07321483347669756, 6],
+    ["alone", 0.0, 0, 0, 1, 0.04592070994846937, 0.08696813136339188, 0.06603868394932513, 6],
+]
+
+
+def test_learner_interface_keeps_the_lwpr_numbers(small_run):
+    assert isinstance(small_run["learner_cfg"], scenario._learner.LWPRLearner)
+    rows = scenario.phase_tables(SMALL, small_run["phases"],
+                                 scenario.lane_widths(SMALL, small_run["worlds"]))
+    keys = ("demo_s", "demo_corners", "interventions", "clean_laps", "ct_mean_lw", "ct_max_lw",
+            "steer_rms", "n_rfs")
+    got = [[r["phase"]] + [r[k] for k in keys] for r in rows]
+    for g, want in zip(got, SMALL_ROWS_LWPR):
+        assert g[0] == want[0] and g[2:5] == want[2:5] and g[-1] == want[-1], (g, want)
+        np.testing.assert_allclose(g[1:2] + g[5:8], want[1:2] + want[5:8], rtol=1e-6, atol=0)
 
 
 def test_pca_facts(small_run):
@@ -330,7 +352,7 @@ def test_jit_step_equals_eager_step(small_run):
     """Eager `frame` (op by op) reproduces the jitted scan's first frame of the
     demonstration (manual: every stage runs, the LWPR update too). The autonomous
     path is checked against the scan in the vmap test below."""
-    per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
+    per, lcfg = small_run["perception"], small_run["learner_cfg"]
     with jax.enable_x64(False):
         for name, n in (("demo", 1),):
             ph = {p.name: p for p in SMALL.phases}[name]
@@ -348,7 +370,7 @@ def test_jit_step_equals_eager_step(small_run):
 def test_vmapped_frames_equal_separate_frames(small_run):
     """One vmapped frame over two cars (the starts of both phases, with their
     own phase flags) equals each car's frame in its own jitted scan."""
-    per, lcfg = small_run["perception"], small_run["lwpr_cfg"]
+    per, lcfg = small_run["perception"], small_run["learner_cfg"]
     names = ("demo", "alone")
     ph = {p.name: p for p in SMALL.phases}
     with jax.enable_x64(False):

@@ -4,6 +4,8 @@ Plain NumPy over the frame records a phase returns: mode per frame
 (operator.MANUAL / AUTONOMOUS / CORRECTION), whether the demonstration was
 over (released), cross-track error, progress along the track in laps,
 corners completed, and the teacher's, predicted and executed steering.
+Across seeds, `claims` states each of the chapter's claims (section 4.2) as
+the rate of seeds that meet a stated criterion, with a bootstrap CI over seeds.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import math
 
 import numpy as np
 
+from jlearn import stats
 from jlearn.drive.operator import AUTONOMOUS, CORRECTION, MANUAL
 
 PENALTY_S = 6.0  # PilotNet: each intervention costs 6 s of autonomy
@@ -165,3 +168,114 @@ def to_csv(rows) -> str:
     for row in rows:
         w.writerow(row)
     return buf.getvalue()
+
+
+# --------------------------------------------------------------------------
+# The chapter's claims as rates over seeds
+# --------------------------------------------------------------------------
+
+CW_DEMO_LAPS = 1.5  # "1.5 laps of demonstration is sufficient"
+CCW_DEMO_LAPS = 1.0  # "three quarters of one lap": about 0.75, at most one lap
+
+# (key, the chapter's sentence (section 4.2.1-4.2.2), the criterion a seed meets)
+CLAIMS = (
+    ("cw", "For the indoor track, 1.5 laps of demonstration is sufficient for autonomous "
+           "operation.",
+     f"cw: released after <= {CW_DEMO_LAPS:g} laps of demonstration, then >= 1 lap "
+     "without intervention"),
+    ("ccw", "After turning the robot around, additional demonstration during three "
+            "quarters of one lap is enough for successful autonomous driving counter "
+            "clockwise around the track.",
+     f"ccw: released after <= {CCW_DEMO_LAPS:g} lap of demonstration, then >= 1 lap "
+     "without intervention"),
+    ("markers", "Road side markers are changed and the robot generalizes, that is it "
+                "successfully continues to navigate the track without additional training.",
+     "markers (learning off): no intervention"),
+    ("road", "When changing the road itself, the robot is still able to follow the track",
+     "road (learning off): no intervention"),
+    ("road_cut", "... with a tendency to cut the upper left corner compared to the "
+                 "autonomous trajectories from the unaltered track.",
+     "max abs cross-track on the changed road > on the unaltered track (recheck_cw, else "
+     "cw after release), same seed"),
+)
+
+
+def _by_seed(rows, phase):
+    return {r["seed"]: r for r in rows if r["phase"] == phase}
+
+
+def claim_outcomes(rows) -> dict:
+    """{claim key: (seeds, outcome 0/1 per seed, measured value per seed, what the
+    value is)} for the claims whose phases the rows hold (phase names of
+    scenario.CHAPTER_PHASES)."""
+    out = {}
+    for key, limit in (("cw", CW_DEMO_LAPS), ("ccw", CCW_DEMO_LAPS)):
+        ph = _by_seed(rows, key)
+        if ph:
+            s = sorted(ph)
+            ok = [ph[i]["auto_s"] > 0 and ph[i]["demo_laps"] <= limit + 1e-9
+                  and ph[i]["clean_laps"] >= 1 for i in s]
+            out[key] = (s, np.asarray(ok, float),
+                        np.asarray([ph[i]["demo_laps"] if ph[i]["auto_s"] > 0 else np.nan
+                                    for i in s], float), "demo laps (released seeds)")
+    for key in ("markers", "road"):
+        ph = _by_seed(rows, key)
+        if ph:
+            s = sorted(ph)
+            out[key] = (s, np.asarray([ph[i]["interventions"] == 0 for i in s], float),
+                        np.asarray([ph[i]["interventions_per_lap"] for i in s], float),
+                        "interventions per lap")
+    road = _by_seed(rows, "road")
+    ref = _by_seed(rows, "recheck_cw") or _by_seed(rows, "cw")
+    s = sorted(set(road) & set(ref))
+    if s:
+        d = np.asarray([road[i]["ct_max_lw"] - ref[i]["ct_max_lw"] for i in s], float)
+        out["road_cut"] = (s, (d > 0).astype(float), d,
+                           "max abs ct, changed - unaltered (lane widths)")
+    return out
+
+
+def _mean_ci(x, n_boot, level):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    lo, hi = stats.bootstrap_ci(x, n_boot=n_boot, level=level)
+    return float(x.mean()), float(lo), float(hi)
+
+
+def claims(rows, n_boot: int = 10000, level: float = 0.95) -> list:
+    """One dict per claim the rows can test: key, sentence, criterion, n (seeds),
+    rate (fraction of seeds meeting the criterion) with its percentile
+    bootstrap CI over seeds (rate_lo, rate_hi; NaN for one seed), and the
+    measured value behind it: value (what), value_mean, value_lo, value_hi."""
+    got = claim_outcomes(rows)
+    out = []
+    for key, sentence, criterion in CLAIMS:
+        if key not in got:
+            continue
+        seeds, ok, val, what = got[key]
+        rate, lo, hi = _mean_ci(ok, n_boot, level)
+        vm, vlo, vhi = _mean_ci(val, n_boot, level)
+        out.append(dict(key=key, sentence=sentence, criterion=criterion, n=len(seeds),
+                        rate=rate, rate_lo=lo, rate_hi=hi, value=what, value_mean=vm,
+                        value_lo=vlo, value_hi=vhi))
+    return out
+
+
+def claims_markdown(claim_rows, level: float = 0.95) -> str:
+    """The claims as a Markdown table beside the chapter's sentences."""
+    pct = f"{100 * level:g}%"
+    lines = [f"| the chapter (section 4.2) | criterion per seed | seeds | rate | {pct} CI "
+             f"| measured: mean [{pct} CI] |", "|---|---|---:|---:|---|---|"]
+    for c in claim_rows:
+        ci = "-" if math.isnan(c["rate_lo"]) else f"[{c['rate_lo']:.2f}, {c['rate_hi']:.2f}]"
+        if math.isnan(c["value_mean"]):
+            v = f"{c['value']}: -"
+        elif math.isnan(c["value_lo"]):
+            v = f"{c['value']}: {c['value_mean']:.3g}"
+        else:
+            v = f"{c['value']}: {c['value_mean']:.3g} [{c['value_lo']:.3g}, {c['value_hi']:.3g}]"
+        lines.append(f"| \"{c['sentence']}\" | {c['criterion']} | {c['n']} | {c['rate']:.2f} "
+                     f"| {ci} | {v} |")
+    return "\n".join(lines) + "\n"

@@ -111,3 +111,40 @@ def steering(cfg, records, path, seed: int = 0, phases=None, t_max=None):
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     axes[-1, 0].set_xlabel("time in phase (s)")
     return _save(fig, path)
+
+
+# per-seed metrics shown by `distributions`: (row key, axis label, phases it applies to)
+DISTRIBUTIONS = (
+    ("demo_laps", "demonstration laps until release", "demo"),
+    ("interventions_per_lap", "interventions per lap after release", "all"),
+    ("clean_laps", "laps without intervention", "all"),
+    ("ct_mean_lw", "mean |cross-track| (lane widths), autonomous", "all"),
+)
+
+
+def distributions(cfg, rows, path):
+    """Per-seed metrics across seeds, one panel per metric, one column per phase:
+    each seed a dot (jittered sideways), the median a bar (phase_metrics rows)."""
+    names = [p.name for p in cfg.phases]
+    demo = [p.name for p in cfg.phases if p.demo_corners > 0]
+    fig, axes = plt.subplots(len(DISTRIBUTIONS), 1, figsize=(max(6.0, 1.3 * len(names)), 2.6 *
+                                                             len(DISTRIBUTIONS)),
+                             squeeze=False, layout="constrained")
+    rng = np.random.default_rng(0)
+    n_seeds = len({r["seed"] for r in rows})
+    for ax, (key, label, which) in zip(axes[:, 0], DISTRIBUTIONS):
+        cols = demo if which == "demo" else names
+        for i, name in enumerate(cols):
+            v = np.asarray([r[key] for r in rows if r["phase"] == name], float)
+            v = v[np.isfinite(v)]
+            if v.size == 0:
+                continue
+            ax.scatter(i + rng.uniform(-0.18, 0.18, v.size), v, s=9, alpha=0.55,
+                       color="tab:blue", lw=0)
+            ax.hlines(np.median(v), i - 0.3, i + 0.3, color="k", lw=1.6)
+        ax.set_xticks(range(len(cols)), cols, fontsize=8)
+        ax.set_xlim(-0.6, len(cols) - 0.4)
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].set_title(f"per-seed metrics over {n_seeds} seed(s); bar = median", fontsize=9)
+    return _save(fig, path)

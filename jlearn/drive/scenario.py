@@ -2,11 +2,20 @@
 
 One frame of the online loop (drive-design.md; architecture.md, "How data
 flows"): car pose -> `camera.render` -> `gist.gist` -> `pca.project` ->
-`lwpr.predict` -> the executed command chosen by the operator's mode ->
-`lwpr.update` while manual (demonstration and corrections) -> `car.step`.
-A phase is a `lax.scan` over frames (in chunks of `chunk` frames, so that
-every phase reuses one compiled program), vmapped over seeds (teacher noise
-and start pose) when more than one seed runs.
+`learner.predict` -> the executed command chosen by the operator's mode ->
+`learner.update` while manual (demonstration and corrections) -> `car.step`.
+The learner is any of `jlearn.learner` (DriveConfig.learner: "lwpr", the
+default, or "mlp"); the scenario calls that interface only. A phase is a
+`lax.scan` over frames (in chunks of `chunk` frames, so that every phase
+reuses one compiled program), vmapped over seeds when more than one seed runs.
+
+Worlds (DriveConfig.world, a `worlds.WorldRanges`): "chapter" (the default)
+drives every seed on the scenario's layouts and textures, a seed changing
+only the teacher's noise process and the start pose; "random" draws one
+world per seed (`worlds.draw`: layout, textures, markers, lighting, camera
+jitter, teacher noise, start pose), stacks them (`worlds.stack_worlds`) and
+runs all seeds in one compiled program vmapped over the stacked worlds. A
+seed's world and its results do not depend on which other seeds run with it.
 
 Before the scenario, the teacher drives one lap clockwise and one lap
 counter-clockwise; the PCA basis of their Gist vectors is fitted once and
@@ -32,12 +41,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jlearn import gist as _gist
-from jlearn import lwpr, pca
+from jlearn import learner as _learner
+from jlearn import lwpr, mlp, pca
 from jlearn.drive import camera, car, metrics, operator, teacher, track
+from jlearn.drive import worlds as _worlds
 from jlearn.drive.operator import AUTONOMOUS, OperatorConfig
 
 MAX_CORNERS = 32  # corner slots of a world (fixed shape; layouts have fewer)
 PLACES = ("auto", "start")
+LEARNERS = ("lwpr", "mlp")
 
 
 # --------------------------------------------------------------------------
@@ -58,6 +70,12 @@ class Phase:
         evaluation with learning off; the operator still intervenes).
     layout: a name in `track.layouts`; None = the scenario's layout.
     look, markers: the ground texture (`track.texture`).
+    With world="random" (DriveConfig.world) a phase drives the seed's own
+    world: `layout` not None means the seed's changed road and `markers`
+    other than "a" its changed markers (`worlds.changed`); `look` must be
+    "indoor" (the seed's drawn look); "cw" is the drawn travel direction;
+    `laps` counts laps of the training layout's length (DriveConfig.layout),
+    so that every seed's phase has the same number of frames.
     place: "auto" continues where the last phase ended (turning the car
         round on the spot when the direction changes, starting at the
         track's start when the layout changes); "start" starts at the
@@ -123,6 +141,15 @@ def drive_lwpr(n_in: int = 32) -> lwpr.LWPRConfig:
                            max_proj=8, update_D=True)
 
 
+def drive_mlp(n_in: int = 32) -> mlp.MLPConfig:
+    """The scenario's network learner (learner="mlp"): n_in = pca_dim, one output
+    (steering), the network defaults of `mlp.MLPConfig` otherwise. norm_in and
+    radius are stand-ins: `learner_config` sets norm_in as LWPR's (the range of
+    the first component) and radius = 1 / sqrt(init_D), the width of a fresh
+    LWPR RF, so that the operator's w_cut means the same for both learners."""
+    return mlp.MLPConfig(n_in=n_in, n_out=1)
+
+
 # The wide RFs here overlap: ~80% of them take part in an update, where
 # computing every slot beats gathering them.
 LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
@@ -135,11 +162,16 @@ class DriveConfig:
     World: `layout` (training track), texture resolution `px_per_m` and
     `texture_seed`, `car` (speed, wheelbase, lock, dt = 1 / rate: 30 Hz),
     `camera`, `teacher` (pure pursuit with lag and noise; its wheelbase,
-    lock and dt must equal the car's), `gist`. Learning: `pca_dim` (32, the
-    default; 256 is the chapter's, `DriveConfig.chapter()`), `w_ref`
-    (init_D from data), `lwpr` (the learner's LWPRConfig: its n_in and
-    n_out are set from pca_dim and the one steering output, its norm_in and
-    init_D from the data), `pred_cutoff` (LWPR's prediction cutoff).
+    lock and dt must equal the car's), `gist`; `world` (`worlds.WorldRanges`:
+    "chapter", the default, or "random" worlds drawn per seed; the ranges'
+    own px_per_m sets the random worlds' textures, and the PCA basis is always
+    fitted on `layout`). Learning: `pca_dim` (32, the default; 256 is the
+    chapter's, `DriveConfig.chapter()`), `w_ref` (init_D from data),
+    `learner` ("lwpr" or "mlp"), `lwpr` (LWPR's LWPRConfig: its n_in and n_out
+    are set from pca_dim and the one steering output, its norm_in and init_D
+    from the data), `mlp` (the network's MLPConfig, `drive_mlp`: n_in, n_out
+    set as LWPR's, norm_in and radius from the data), `pred_cutoff` (LWPR's
+    prediction cutoff).
     Operator and readiness: `operator`. Protocol: `phases`, `pca_laps`
     (teacher laps per direction for the PCA basis), start pose jitter per
     seed (`start_s`, `jitter_s`, `jitter_lat`, `jitter_yaw`), `chunk`
@@ -158,6 +190,9 @@ class DriveConfig:
     pca_laps: float = 1.0
     w_ref: float = 0.02
     lwpr: lwpr.LWPRConfig = dataclasses.field(default_factory=drive_lwpr)
+    learner: str = "lwpr"
+    mlp: mlp.MLPConfig = dataclasses.field(default_factory=drive_mlp)
+    world: _worlds.WorldRanges = dataclasses.field(default_factory=_worlds.WorldRanges)
     pred_cutoff: float = 0.001
     phases: tuple = CHAPTER_PHASES
     start_s: float = 0.0
@@ -199,6 +234,19 @@ class DriveConfig:
             except ValueError as e:
                 bad("lwpr", f"with n_in=pca_dim={self.pca_dim}: {e}")
             object.__setattr__(self, "lwpr", lc)
+        if self.learner not in LEARNERS:
+            bad("learner", f"must be one of {LEARNERS}")
+        if not isinstance(self.mlp, mlp.MLPConfig):
+            bad("mlp", "must be an mlp.MLPConfig")
+        if (self.mlp.n_in, self.mlp.n_out) != (self.pca_dim, 1):
+            try:
+                mc = dataclasses.replace(self.mlp, n_in=self.pca_dim, n_out=1, norm_in=1.0,
+                                         norm_out=1.0)
+            except ValueError as e:
+                bad("mlp", f"with n_in=pca_dim={self.pca_dim}: {e}")
+            object.__setattr__(self, "mlp", mc)
+        if not isinstance(self.world, _worlds.WorldRanges):
+            bad("world", "must be a worlds.WorldRanges")
         if not (isinstance(self.pred_cutoff, (int, float)) and 0 <= self.pred_cutoff < 1):
             bad("pred_cutoff", "must be in [0, 1)")
         if not isinstance(self.phases, tuple) or not self.phases \
@@ -213,6 +261,22 @@ class DriveConfig:
                 bad(name, "must be a finite number (>= 0 for a jitter)")
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             bad("chunk", "must be an int >= 1")
+        if self.random_worlds:
+            for p in self.phases:
+                if p.look != "indoor":
+                    bad("phases", f"phase {p.name!r}: look={p.look!r}; with world=random a "
+                                  "phase drives the seed's drawn look ('indoor')")
+                if p.layout is not None and p.markers != "a":
+                    bad("phases", f"phase {p.name!r} changes both the road and the markers; "
+                                  "with world=random a phase changes one of them")
+            if self.world.max_corners != MAX_CORNERS:
+                bad("world", f"world.max_corners={self.world.max_corners} must equal "
+                             f"MAX_CORNERS={MAX_CORNERS}")
+
+    @property
+    def random_worlds(self) -> bool:
+        """One drawn world per seed (world.world == "random")."""
+        return self.world.world == "random"
 
     @property
     def dt(self) -> float:
@@ -237,25 +301,30 @@ class DriveConfig:
 class World(NamedTuple):
     """A track in one driving direction with its ground texture.
 
-    image (H, W) float grey; meta: `track.GroundMeta` of arrays; trk: the
-    sampled centreline in the travel direction; corner_end (MAX_CORNERS,)
-    arclength where each corner ends in travel order (NaN: no corner).
+    image (H, W) grey (float, or uint8 for drawn worlds); meta:
+    `track.GroundMeta` of arrays; trk: the sampled centreline in the travel
+    direction; corner_end (MAX_CORNERS,) arclength where each corner ends in
+    travel order (NaN: no corner); view: the frame's `camera.View` (None: the
+    config's camera as it is); noise_std: the teacher's steering noise (None:
+    teacher.noise_std). Drawn worlds set both (`drawn_world`).
     """
 
     image: jnp.ndarray
     meta: track.GroundMeta
     trk: track.Track
     corner_end: jnp.ndarray
+    view: camera.View | None = None
+    noise_std: jnp.ndarray | None = None
 
 
 class Carry(NamedTuple):
-    """Per-car loop state: the car, the teacher, the learner, the operator,
-    and progress bookkeeping (s at the last frame, progress in m since the
-    phase started, arclength s0 where it started), the PRNG key."""
+    """Per-car loop state: the car, the teacher, the learner's model, the
+    operator, and progress bookkeeping (s at the last frame, progress in m
+    since the phase started, arclength s0 where it started), the PRNG key."""
 
     car: car.CarState
     teacher: teacher.TeacherState
-    lwpr: lwpr.LWPRState
+    model: object
     op: operator.OperatorState
     s_prev: jnp.ndarray
     progress: jnp.ndarray
@@ -300,14 +369,15 @@ def _ground(lay: track.Layout, look: str, markers: str, px_per_m: float, seed: i
     return track.texture(track.build(lay), look=look, markers=markers, px_per_m=px_per_m, seed=seed)
 
 
-def make_worlds(cfg: DriveConfig) -> dict:
+def make_worlds(cfg: DriveConfig, phases: bool = True) -> dict:
     """{phase name: World} plus 'pca_cw' / 'pca_ccw' (training track, given
-    look), textures padded to one shape so that every phase shares a compile."""
+    look), textures padded to one shape so that every phase shares a compile
+    (phases=False: the two PCA worlds alone)."""
     specs = {}
     base = track.layouts[cfg.layout]
     specs["pca_cw"] = (base, base, "indoor", "a")
     specs["pca_ccw"] = (base.reversed(), base, "indoor", "a")
-    for ph in cfg.phases:
+    for ph in (cfg.phases if phases else ()):
         lay0 = track.layouts[ph.layout or cfg.layout]
         specs[ph.name] = (_layout(cfg, ph), lay0, ph.look, ph.markers)
     grounds = {k: _ground(lay0, look, mk, float(cfg.px_per_m), int(cfg.texture_seed))
@@ -330,10 +400,62 @@ def make_worlds(cfg: DriveConfig) -> dict:
     return worlds
 
 
-def ground_of(cfg: DriveConfig, ph: Phase) -> track.Ground:
-    """The (unpadded) ground texture a phase drives on (for figures)."""
+def ground_of(cfg: DriveConfig, ph: Phase, seed: int = 0) -> track.Ground:
+    """The (unpadded) ground texture a phase drives on (for figures); with
+    world="random" the one of world `seed`."""
+    if cfg.random_worlds:
+        return _worlds.ground(phase_spec(cfg, ph, seed), cfg.world)
     lay0 = track.layouts[ph.layout or cfg.layout]
     return _ground(lay0, ph.look, ph.markers, float(cfg.px_per_m), int(cfg.texture_seed))
+
+
+def _variant(ph: Phase) -> str:
+    """Which of a drawn world's versions a phase drives: "base", "markers" or "road"."""
+    return "road" if ph.layout is not None else ("markers" if ph.markers != "a" else "base")
+
+
+def phase_spec(cfg: DriveConfig, ph: Phase, seed: int) -> _worlds.WorldSpec:
+    """The drawn world (world="random") that phase `ph` of seed `seed` drives."""
+    spec = _worlds.draw(cfg.world, seed)
+    v = _variant(ph)
+    return spec if v == "base" else _worlds.changed(spec, cfg.world, v)
+
+
+def drawn_world(data: _worlds.WorldData, direction: str) -> World:
+    """The scenario's World of a built (or stacked) drawn world in a travel direction:
+    "cw" as drawn, "ccw" reversed; with its View and teacher noise."""
+    rev = direction == "ccw"
+    return World(image=data.image, meta=data.meta, trk=data.trk_rev if rev else data.trk,
+                 corner_end=data.corner_end_rev if rev else data.corner_end, view=data.view,
+                 noise_std=data.teacher_noise_std)
+
+
+def make_drawn_worlds(cfg: DriveConfig, seed_ids) -> tuple:
+    """({variant: stacked WorldData}, per-seed facts) of the seeds' drawn worlds
+    (world="random"): each variant the phases need, built per seed and stacked."""
+    f = _float()
+    base = [_worlds.draw(cfg.world, int(s)) for s in seed_ids]
+    specs = {"base": base}
+    for ph in cfg.phases:
+        v = _variant(ph)
+        if v not in specs:
+            specs[v] = [_worlds.changed(sp, cfg.world, v) for sp in base]
+    data = {v: _worlds.stack_worlds([_worlds.build(sp, cfg.world, f) for sp in sps])
+            for v, sps in specs.items()}
+    facts = []
+    for i, sp in enumerate(base):
+        lay = sp.layout
+        d = dict(seed=int(sp.seed), tiles=len(lay.tiles), corners=sum(k != "S" for k in lay.tiles),
+                 left_corners=sum(k == "L" for k in lay.tiles), lane_width=float(lay.lane_width),
+                 ground=sp.look.ground, road=sp.look.road, markers=sp.markers.kind,
+                 gain=sp.gain, offset=sp.offset, gamma=sp.gamma, d_height=sp.d_height,
+                 d_pitch_deg=sp.d_pitch_deg, teacher_noise_std=sp.teacher_noise_std)
+        if "markers" in specs:
+            d["changed_markers"] = specs["markers"][i].markers.kind
+        if "road" in specs:
+            d["changed_road_tiles"] = len(specs["road"][i].layout.tiles)
+        facts.append(d)
+    return data, facts
 
 
 # --------------------------------------------------------------------------
@@ -357,28 +479,30 @@ def corners_done(world: World, s0, progress):
 
 def perceive(cfg: DriveConfig, world: World, per: Perception, pose):
     """Camera image -> Gist -> PCA vector of one car."""
-    img = camera.render(cfg.camera, world.image, world.meta, pose)
+    img = camera.render(cfg.camera, world.image, world.meta, pose, view=world.view)
     return pca.project(per.pca, _gist.gist(cfg.gist, img))
 
 
-def frame(cfg: DriveConfig, lcfg: lwpr.LWPRConfig, world: World, per: Perception,
-          c: Carry, demo_corners, learn):
+def frame(cfg: DriveConfig, lc, world: World, per: Perception, c: Carry, demo_corners, learn):
     """One frame of the online loop for one car; returns (carry, record).
 
-    The operator decides this frame's mode from the current pose (corners
-    completed, cross-track error) and the system's readiness; autonomous
-    frames execute LWPR's prediction, the others the teacher's command,
-    which then trains LWPR when `learn`.
+    `lc` is the learner's config (`learner_config`). The operator decides
+    this frame's mode from the current pose (corners completed, cross-track
+    error) and the system's readiness (`learner.readiness` above w_cut and
+    the confidence under conf_max); autonomous frames execute the learner's
+    prediction, the others the teacher's command, which then trains the
+    learner when `learn`.
     """
     pose = car.pose(c.car)
     z = perceive(cfg, world, per, pose)
-    y, conf = lwpr.predict(lcfg, c.lwpr, z, cfg.pred_cutoff)
-    w_max = jnp.max(lwpr.activations(lcfg, c.lwpr, z, trusted_only=True))
+    y, conf = _learner.predict(lc, c.model, z)
+    w_max = _learner.readiness(lc, c.model, z)
     is_ready = operator.ready(cfg.operator, w_max, conf[0])
     u_pred = jnp.clip(y[0], -1.0, 1.0)
 
     key, k_teach = jax.random.split(c.key)
-    t_state, u_teach = teacher.step(cfg.teacher, c.teacher, world.trk, c.car, k_teach)
+    t_state, u_teach = teacher.step(cfg.teacher, c.teacher, world.trk, c.car, k_teach,
+                                    noise_std=world.noise_std)
 
     ct, s, _ = track.locate(world.trk, pose[:2])
     L = world.trk.length
@@ -390,36 +514,43 @@ def frame(cfg: DriveConfig, lcfg: lwpr.LWPRConfig, world: World, per: Perception
     auto = op.mode == AUTONOMOUS
     u_exec = jnp.where(auto, u_pred, u_teach)
     train = (~auto) & learn
-    ls = jax.lax.cond(train, lambda st: lwpr.update(lcfg, st, z, u_teach[None],
-                                                    execution=LWPR_EXECUTION)[0],
-                      lambda st: st, c.lwpr)
+    ls = jax.lax.cond(train, lambda st: _learner.update(lc, st, z, u_teach[None])[0],
+                      lambda st: st, c.model)
     new_car = car.step(cfg.car, c.car, u_exec)
 
     rec = dict(x=pose[0], y=pose[1], yaw=pose[2], cross_track=ct, progress=progress / L,
                corners=corners, mode=op.mode, released=op.released, ready=is_ready,
                u_teacher=u_teach, u_pred=u_pred, conf=conf[0], pred_valid=conf[0] < 1e19,
-               u_exec=u_exec, trained=train, w_max=w_max, n_rfs=lwpr.num_rfs(ls)[0])
+               u_exec=u_exec, trained=train, w_max=w_max, n_rfs=_learner.size(lc, ls))
     return Carry(new_car, t_state, ls, op, s, progress, c.s0, key), rec
 
 
-def _scan(cfg, lcfg, n, world, per, carry, demo_corners, learn):
+def _scan(cfg, lc, n, world, per, carry, demo_corners, learn):
     def body(cc, _):
-        return frame(cfg, lcfg, world, per, cc, demo_corners, learn)
+        return frame(cfg, lc, world, per, cc, demo_corners, learn)
 
     return jax.lax.scan(body, carry, None, length=n)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def run_chunk(cfg, lcfg, n, world, per, carry, demo_corners, learn):
-    """`n` frames of one car (jitted; cfg, lcfg, n static)."""
-    return _scan(cfg, lcfg, n, world, per, carry, demo_corners, learn)
+def run_chunk(cfg, lc, n, world, per, carry, demo_corners, learn):
+    """`n` frames of one car (jitted; cfg, lc, n static)."""
+    return _scan(cfg, lc, n, world, per, carry, demo_corners, learn)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def run_chunk_batch(cfg, lcfg, n, world, per, carry, demo_corners, learn):
+def run_chunk_batch(cfg, lc, n, world, per, carry, demo_corners, learn):
     """`n` frames of a batch of cars (carry with a leading axis), one shared world."""
-    f = lambda cc: _scan(cfg, lcfg, n, world, per, cc, demo_corners, learn)  # noqa: E731
+    f = lambda cc: _scan(cfg, lc, n, world, per, cc, demo_corners, learn)  # noqa: E731
     return jax.vmap(f)(carry)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def run_chunk_worlds(cfg, lc, n, world, per, carry, demo_corners, learn):
+    """`n` frames of a batch of cars, each in its own world (world and carry
+    with a leading axis: one compiled program for every seed's world)."""
+    f = lambda w, cc: _scan(cfg, lc, n, w, per, cc, demo_corners, learn)  # noqa: E731
+    return jax.vmap(f)(world, carry)
 
 
 # --------------------------------------------------------------------------
@@ -517,7 +648,7 @@ def phase_carry(cfg: DriveConfig, ph: Phase, world: World, pose, ls, key):
     """Carry at a phase start: given pose, fresh teacher and operator, progress 0."""
     f = _float()
     _, s, _ = track.locate(world.trk, pose[:2])
-    return Carry(car=car.from_pose(pose), teacher=teacher.init(cfg.teacher, f), lwpr=ls,
+    return Carry(car=car.from_pose(pose), teacher=teacher.init(cfg.teacher, f), model=ls,
                  op=operator.init(ph.demo_corners == 0), s_prev=s,
                  progress=jnp.zeros((), f), s0=s, key=key)
 
@@ -528,16 +659,18 @@ def _placement(prev: Phase | None, ph: Phase, cfg: DriveConfig) -> str:
     return "turn" if ph.direction != prev.direction else "continue"
 
 
-def run_phase(cfg, lcfg, world, per, carry, ph: Phase, batched: bool, log=None):
-    """Run one phase in chunks; returns (carry, records {field: (B?, T)})."""
-    n = cfg.lap_frames(float(world.trk.length), ph.laps)
+def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None):
+    """Run one phase of `n` frames (default: ph.laps of world's track) in chunks;
+    returns (carry, records {field: (B?, T)}). batched: False (one car), True
+    (cars sharing `world`) or "worlds" (world with a leading axis, one per car)."""
+    n = cfg.lap_frames(float(world.trk.length), ph.laps) if n is None else n
     demo = jnp.asarray(ph.demo_corners, jnp.int32)
     learn = jnp.asarray(ph.learn)
-    fn = run_chunk_batch if batched else run_chunk
+    fn = run_chunk_worlds if batched == "worlds" else (run_chunk_batch if batched else run_chunk)
     recs = []
     t0 = time.time()
     for i in range(n // cfg.chunk):
-        carry, r = fn(cfg, lcfg, cfg.chunk, world, per, carry, demo, learn)
+        carry, r = fn(cfg, lc, cfg.chunk, world, per, carry, demo, learn)
         recs.append(jax.tree_util.tree_map(np.asarray, r))
         if log is not None and (i + 1) % max(1, (n // cfg.chunk) // 4) == 0:
             log(f"  {ph.name}: {(i + 1) * cfg.chunk}/{n} frames, {time.time() - t0:.0f} s")
@@ -546,29 +679,73 @@ def run_phase(cfg, lcfg, world, per, carry, ph: Phase, batched: bool, log=None):
     return carry, rec
 
 
-def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
-    """The whole protocol: teacher laps -> PCA -> phases. Returns a dict with
-    'phases' {name: records (seeds, T) per field}, 'starts' {name: Carry at
-    the phase's first frame}, 'lwpr_cfg', 'lwpr_state' (at the end),
-    'perception', 'worlds', 'info' (PCA facts), 'timing'."""
+def learner_config(cfg: DriveConfig, lcfg: lwpr.LWPRConfig):
+    """The learner of the scenario (cfg.learner) with its data-set scales: LWPR's
+    fitted LWPRConfig with the prediction cutoff, or the network with LWPR's
+    norm_in and radius = 1 / sqrt(init_D) (`drive_mlp`)."""
+    if cfg.learner == "lwpr":
+        return _learner.LWPRLearner(lcfg, cutoff=cfg.pred_cutoff, execution=LWPR_EXECUTION)
+    return dataclasses.replace(cfg.mlp, norm_in=float(lcfg.norm_in),
+                               radius=1.0 / math.sqrt(float(lcfg.init_D)))
+
+
+MODEL_STREAM = 0x6D6F64  # fold_in(key, MODEL_STREAM): the stream of the learners' init keys
+
+
+def seed_keys(key, seed_ids):
+    """(run keys, model keys) of seeds `seed_ids`: seed i's keys are fold_in(., i), the
+    same at any batch size; run keys from the second half of split(key), model keys
+    (the learner's init) from fold_in(key, MODEL_STREAM)."""
+    _, k_run = jax.random.split(key)
+    k_model = jax.random.fold_in(key, MODEL_STREAM)
+    ids = jnp.asarray(seed_ids)
+    return (jax.vmap(lambda i: jax.random.fold_in(k_run, i))(ids),
+            jax.vmap(lambda i: jax.random.fold_in(k_model, i))(ids))
+
+
+def training_length(cfg: DriveConfig) -> float:
+    """Lap length (m) of the training layout: a phase's laps with world="random"."""
+    return float(track.build(track.layouts[cfg.layout]).length)
+
+
+def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_seed: int = 0):
+    """The whole protocol: teacher laps -> PCA -> phases, for seeds first_seed,
+    ..., first_seed + seeds - 1. Returns a dict with 'phases' {name: records
+    (seeds, T) per field}, 'starts' {name: Carry at the phase's first frame},
+    'lwpr_cfg' (the fitted LWPRConfig), 'learner_cfg', 'learner_state' (at the
+    end), 'perception', 'worlds', 'seed_ids', 'world_facts' (world="random":
+    one dict per seed; else None), 'info' (PCA facts), 'timing'."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"run_scenario: seeds must be an int >= 1, got {seeds!r}")
+    if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
+        raise ValueError(f"run_scenario: first_seed must be an int >= 0, got {first_seed!r}")
     key = jax.random.PRNGKey(0) if key is None else key
     log = log or (lambda *_: None)
     t_start = time.time()
-    worlds = make_worlds(cfg)
-    k_pca, k_run = jax.random.split(key)
+    drawn = cfg.random_worlds
+    seed_ids = list(range(first_seed, first_seed + seeds))
+    worlds = make_worlds(cfg, phases=not drawn)
+    facts = None
+    if drawn:
+        t = time.time()
+        data, facts = make_drawn_worlds(cfg, seed_ids)
+        for ph in cfg.phases:
+            worlds[ph.name] = drawn_world(data[_variant(ph)], ph.direction)
+        log(f"{seeds} world(s) drawn and built in {time.time() - t:.0f} s")
+    k_pca, _ = jax.random.split(key)
     t = time.time()
     G = teacher_laps(cfg, worlds, k_pca)
     per, lcfg, info = fit_perception(cfg, G)
+    lc = learner_config(cfg, lcfg)
     info["t_pca_s"] = time.time() - t
     log(f"PCA from {G.shape[0]} teacher frames: norm_in {info['norm_in']:.4g}, "
         f"d2_med {info['d2_med']:.4g}, init_D {info['init_D']:.4g} ({info['t_pca_s']:.0f} s)")
-    batched = seeds > 1
-    keys = jax.vmap(lambda i: jax.random.fold_in(k_run, i))(jnp.arange(seeds))  # seed i: same key at any batch size
-    ls = lwpr.init(lcfg)
-    if batched:
-        ls = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (seeds,) + a.shape), ls)
+    batched = "worlds" if drawn else seeds > 1
+    keys, mkeys = seed_keys(key, seed_ids)  # seed i: same keys at any batch size
+    ls = jax.vmap(lambda k: _learner.init(lc, k))(mkeys)
+    if not batched:
+        ls = jax.tree_util.tree_map(lambda a: a[0], ls)
+    n_fixed = training_length(cfg) if drawn else None
     out, starts, prev, carry = {}, {}, None, None
     timing = {}
     for pi, ph in enumerate(cfg.phases):
@@ -576,28 +753,38 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
         how = _placement(prev, ph, cfg)
         pk = jax.vmap(lambda k: jax.random.fold_in(k, pi))(keys)
         if how == "start":
-            poses = jax.vmap(lambda k: start_pose(cfg, world, k))(pk)
+            if drawn:
+                poses = jax.vmap(_worlds.start_pose)(data[_variant(ph)], world.trk)
+            else:
+                poses = jax.vmap(lambda k: start_pose(cfg, world, k))(pk)
         else:
             poses = car.pose(carry.car) if batched else car.pose(carry.car)[None]
             if how == "turn":
-                poses = jax.vmap(lambda p: turn_pose(world, p))(poses)
+                poses = (jax.vmap(turn_pose)(world, poses) if drawn
+                         else jax.vmap(lambda p: turn_pose(world, p))(poses))
         lsb = ls if batched else jax.tree_util.tree_map(lambda a: a[None], ls)
-        cb = jax.vmap(lambda p, l, k: phase_carry(cfg, ph, world, p, l, k))(poses, lsb, pk)
+        if drawn:
+            cb = jax.vmap(lambda w, p, l, k: phase_carry(cfg, ph, w, p, l, k))(world, poses,
+                                                                              lsb, pk)
+        else:
+            cb = jax.vmap(lambda p, l, k: phase_carry(cfg, ph, world, p, l, k))(poses, lsb, pk)
         carry = cb if batched else jax.tree_util.tree_map(lambda a: a[0], cb)
         starts[ph.name] = carry
         t = time.time()
-        carry, rec = run_phase(cfg, lcfg, world, per, carry, ph, batched, log)
+        n = cfg.lap_frames(n_fixed, ph.laps) if drawn else None
+        carry, rec = run_phase(cfg, lc, world, per, carry, ph, batched, log, n=n)
         timing[ph.name] = time.time() - t
         if not batched:
             rec = {k: v[None] for k, v in rec.items()}
         out[ph.name] = rec
-        ls = carry.lwpr
+        ls = carry.model
         log(f"phase {ph.name}: {rec['mode'].shape[1]} frames in {timing[ph.name]:.0f} s, "
-            f"RFs {rec['n_rfs'][:, -1].tolist()}")
+            f"model size {rec['n_rfs'][:, -1].tolist()}")
         prev = ph
     timing["total"] = time.time() - t_start
-    return dict(phases=out, lwpr_cfg=lcfg, info=info, timing=timing, worlds=worlds,
-                lwpr_state=ls, perception=per, starts=starts)
+    return dict(phases=out, lwpr_cfg=lcfg, learner_cfg=lc, info=info, timing=timing,
+                worlds=worlds, learner_state=ls, perception=per, starts=starts,
+                seed_ids=seed_ids, world_facts=facts)
 
 
 # --------------------------------------------------------------------------
@@ -605,16 +792,19 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None):
 # --------------------------------------------------------------------------
 
 
-def phase_tables(cfg: DriveConfig, records: dict, lane_widths: dict) -> list:
+def phase_tables(cfg: DriveConfig, records: dict, lane_widths: dict, seed_ids=None) -> list:
     """Metric rows (one per phase and seed) of frame records {phase: {field: (seeds, T)}};
-    lane_widths {phase: m}."""
+    lane_widths {phase: m, or one width per seed}; seed_ids: the seeds' numbers
+    (default 0, 1, ...)."""
     rows = []
     for ph in cfg.phases:
         rec = records[ph.name]
+        lw = lane_widths[ph.name]
         for sd in range(rec["mode"].shape[0]):
             r1 = {k: v[sd] for k, v in rec.items()}
-            rows.append(metrics.phase_metrics(r1, dt=cfg.dt, lane_width=lane_widths[ph.name],
-                                              name=ph.name, seed=sd))
+            w = float(lw[sd]) if isinstance(lw, (list, tuple, np.ndarray)) else float(lw)
+            rows.append(metrics.phase_metrics(r1, dt=cfg.dt, lane_width=w, name=ph.name,
+                                              seed=sd if seed_ids is None else int(seed_ids[sd])))
     return rows
 
 
@@ -634,26 +824,37 @@ def mean_rows(rows: list, cfg: DriveConfig) -> list:
 
 def phase_frames(cfg: DriveConfig) -> dict:
     """{phase: frames} the scenario records for each phase (its shapes, without running)."""
+    if cfg.random_worlds:
+        n = training_length(cfg)
+        return {ph.name: cfg.lap_frames(n, ph.laps) for ph in cfg.phases}
     return {ph.name: cfg.lap_frames(float(track.build(_layout(cfg, ph)).length), ph.laps)
             for ph in cfg.phases}
 
 
 def lane_widths(cfg: DriveConfig, worlds: dict) -> dict:
-    """{phase: lane width (m)} of the worlds a scenario drove."""
-    return {ph.name: 2.0 * float(worlds[ph.name].trk.half_width) for ph in cfg.phases}
+    """{phase: lane width (m)} of the worlds a scenario drove; with world="random" a
+    list, one width per seed."""
+    out = {}
+    for ph in cfg.phases:
+        hw = np.asarray(worlds[ph.name].trk.half_width, float)
+        out[ph.name] = (2.0 * hw).tolist() if hw.ndim else 2.0 * float(hw)
+    return out
 
 
-def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print) -> dict:
+def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
+                   first_seed: int = 0) -> dict:
     """Run the scenario; returns its frame records and metrics, writes nothing.
 
     'records' {phase: {field: (seeds, T)}}, 'rows' (per phase and seed), 'mean_rows'
-    (per phase, over seeds), 'lane_widths', 'lwpr_cfg', 'info' (PCA facts), 'timing',
+    (per phase, over seeds), 'claims' (`metrics.claims`), 'lane_widths', 'lwpr_cfg',
+    'learner_cfg', 'seed_ids', 'world_facts', 'info' (PCA facts), 'timing',
     'frames' {phase: T}.
     """
-    res = run_scenario(cfg, key=key, seeds=seeds, log=log)
+    res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed)
     widths = lane_widths(cfg, res["worlds"])
-    rows = phase_tables(cfg, res["phases"], widths)
+    rows = phase_tables(cfg, res["phases"], widths, res["seed_ids"])
     return dict(records=res["phases"], rows=rows, mean_rows=mean_rows(rows, cfg),
-                lane_widths=widths, lwpr_cfg=res["lwpr_cfg"], info=res["info"],
-                timing=res["timing"], seeds=seeds,
+                claims=metrics.claims(rows), lane_widths=widths, lwpr_cfg=res["lwpr_cfg"],
+                learner_cfg=res["learner_cfg"], info=res["info"], timing=res["timing"],
+                seeds=seeds, seed_ids=res["seed_ids"], world_facts=res["world_facts"],
                 frames={ph: int(rec["mode"].shape[1]) for ph, rec in res["phases"].items()})

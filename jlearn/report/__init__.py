@@ -7,8 +7,11 @@ is one job (one method, all its noise levels and
 runs); a *cell* is one (job, noise level). The tables: movements per cluster (Tp totals) with
 the chapter's own numbers beside them, the last-100-targets summary (mean, bootstrap 95% CI,
 quartiles, fraction reached), and naive vs integrated tests per noise level (Welch's, the
-chapter's, and paired t / Wilcoxon on per-seed differences). The cap `max_moves` is stated
-with the results: a target not reached counts max_moves movements, so the cap shapes means.
+chapter's, and paired t / Wilcoxon on per-seed differences). With more than one learner
+(reach.ReachConfig.learner: lwpr, mlp) the tables put the learner beside the method, naive
+and integrated are compared within each learner, and each method's learners are compared
+with LWPR on the same keys (paired by run id). The cap `max_moves` is stated with the
+results: a target not reached counts max_moves movements, so the cap shapes means.
 """
 
 import argparse
@@ -28,6 +31,7 @@ from jlearn import results, stats
 RESULTS_FILE = results.RESULTS_FILE
 METHOD_ORDER = ("lm", "naive", "integrated", "integrated_once", "integrated_model",
                 "integrated_broyden", "integrated_true")
+LEARNER_ORDER = ("lwpr", "mlp")
 
 
 class ReportError(ValueError):
@@ -66,7 +70,9 @@ class Cell:
     precision: str = ""
     wrap: str = ""
     max_rfs: int = 0
-    name: str = ""
+    name: str = ""  # the method's name in tables (label, tag, sweep)
+    learner: str = "lwpr"
+    full_name: str = ""  # name plus the learner where cells have several (figures, verdicts)
 
 
 def find_results(paths: Sequence[str]) -> List[str]:
@@ -97,9 +103,12 @@ def load_cells(paths: Sequence[str]) -> List[Cell]:
         arrays, meta = results.validate(f)
         if meta.get("experiment") != "reach":
             raise ReportError(f"{f}: a {meta.get('experiment')!r} results file, not reaching")
+        learner = str(meta.get("learner") or (meta.get("config") or {}).get("learner") or "lwpr")
+        tag = ",".join(t for t in meta.get("tag", "").split(",") if t and not t.startswith(
+            "learner="))  # the learner has its own column
         for s, sigma in enumerate(meta["sigmas"]):
             cells.append(Cell(
-                sweep=meta.get("sweep_name", ""), label=meta["label"], tag=meta.get("tag", ""),
+                sweep=meta.get("sweep_name", ""), label=meta["label"], tag=tag, learner=learner,
                 method=meta["method"], jacobian=meta.get("jacobian", ""), sigma=float(sigma),
                 noise=meta["noise_labels"][s], max_moves=int(meta["max_moves"]),
                 tol=float(meta["tol"]), seed=int(meta["seed"]),
@@ -109,17 +118,32 @@ def load_cells(paths: Sequence[str]) -> List[Cell]:
                 precision=meta.get("precision", ""), wrap=meta.get("wrap", ""),
                 max_rfs=int(meta.get("max_rfs", 0))))
     sweeps = {c.sweep for c in cells}
+    several = len({c.learner for c in cells}) > 1
     for c in cells:
         tag = ",".join(t.split(".")[-1] for t in c.tag.split(",")) if c.tag else ""
         c.name = c.label + (f" [{tag}]" if tag else "") + (
             f" ({c.sweep})" if len(sweeps) > 1 else "")
+        c.full_name = c.name + (f" / {c.learner}" if several else "")
     cells.sort(key=_order)
     return cells
 
 
 def _order(c: Cell):
     m = METHOD_ORDER.index(c.label) if c.label in METHOD_ORDER else len(METHOD_ORDER)
-    return (c.sigma, c.sweep, c.tag, m, c.label)
+    ln = LEARNER_ORDER.index(c.learner) if c.learner in LEARNER_ORDER else len(LEARNER_ORDER)
+    return (c.sigma, c.sweep, c.tag, ln, c.learner, m, c.label)
+
+
+def _with_learner(row: dict, learner: str, several: bool) -> dict:
+    """row with a learner column after its method column where cells have several learners."""
+    if not several:
+        return row
+    out = {}
+    for k, v in row.items():
+        out[k] = v
+        if k == "method":
+            out["learner"] = learner
+    return out
 
 
 def _chapter(sigma: float) -> Optional[Dict[str, tuple]]:
@@ -130,8 +154,10 @@ def _chapter(sigma: float) -> Optional[Dict[str, tuple]]:
 
 
 def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dict[str, list]:
-    """The report's tables as lists of row dicts: tp, last, tests."""
-    tp_rows, last_rows, test_rows = [], [], []
+    """The report's tables as lists of row dicts: tp, last, tests (naive vs integrated, within
+    a learner) and learners (each learner against LWPR, within a method)."""
+    tp_rows, last_rows, test_rows, learner_rows = [], [], [], []
+    several = len({c.learner for c in cells}) > 1
     summ = {}
     for i, c in enumerate(cells):
         s = stats.summarize(c.moves, c.reached, c.cluster, c.n_rfs, last_n=last_n,
@@ -145,11 +171,12 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
             row[f"Tp{k + 1}"] = float(v)
         row["total"] = float(np.sum(s["tp"]))
         row["chapter"] = ("/".join(str(v) for v in ch[kind])
-                          if ch and kind and s["targets"] == 200 and len(s["tp"]) == 4 else "")
-        tp_rows.append(row)
+                          if ch and kind and c.learner == "lwpr" and s["targets"] == 200
+                          and len(s["tp"]) == 4 else "")
+        tp_rows.append(_with_learner(row, c.learner, several))
         q = s["quartiles_last"]
         rq = s["run_quartiles"]
-        last_rows.append({
+        last_rows.append(_with_learner({
             "noise": c.noise, "sigma": c.sigma, "method": c.name, "precision": c.precision,
             "runs": s["runs"], "mean": s["mean_last"], "ci_low": float(s["ci_last"][0]),
             "ci_high": float(s["ci_last"][1]), "min": q[0], "q1": q[1], "median": q[2],
@@ -158,14 +185,14 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
             "reached": s["reached_all"], "reached_last": s["reached_last"],
             "mean_all": s["mean_all"], "rfs_final": s.get("rfs_final", np.nan),
             "overflow_runs": int(np.sum(c.n_overflow > 0)),
-        })
-    # naive vs each integrated variant, same sweep / tag / noise level
+        }, c.learner, several))
+    # naive vs each integrated variant, same sweep / tag / learner / noise level
     for a in cells:
         if a.method != "naive":
             continue
         for b in cells:
-            if b.method != "integrated" or (b.sweep, b.tag) != (a.sweep, a.tag) or not np.isclose(
-                    a.sigma, b.sigma):
+            if b.method != "integrated" or (b.sweep, b.tag, b.learner) != (
+                    a.sweep, a.tag, a.learner) or not np.isclose(a.sigma, b.sigma):
                 continue
             sl_a = stats.last_n_slice(a.moves.shape[1], last_n)
             sl_b = stats.last_n_slice(b.moves.shape[1], last_n)
@@ -173,14 +200,39 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
             r = stats.compare(a.moves[:, sl_a], b.moves[:, sl_b],
                               a.run_ids if paired else [], b.run_ids if paired else [],
                               n_boot=n_boot)
+            row = {"noise": a.noise, "sigma": a.sigma}
+            if several:
+                row["learner"] = a.learner
             test_rows.append({
-                "noise": a.noise, "sigma": a.sigma, "naive": a.name, "integrated": b.name,
+                **row, "naive": a.name, "integrated": b.name,
                 "runs": f"{a.moves.shape[0]}/{b.moves.shape[0]}",
                 "mean_naive": float(a.moves[:, sl_a].mean()),
                 "mean_integrated": float(b.moves[:, sl_b].mean()), **r,
-                "chapter_p": CHAPTER_P if _chapter(a.sigma) else "",
+                "chapter_p": CHAPTER_P if _chapter(a.sigma) and a.learner == "lwpr" else "",
             })
-    return {"tp": tp_rows, "last": last_rows, "tests": test_rows}
+    # LWPR vs each other learner: same sweep / tag / method / noise level, paired by run id
+    for a in cells:
+        if a.learner != "lwpr":
+            continue
+        for b in cells:
+            if b.learner == "lwpr" or (b.sweep, b.tag, b.label) != (a.sweep, a.tag, a.label) \
+                    or not np.isclose(a.sigma, b.sigma):
+                continue
+            sl_a = stats.last_n_slice(a.moves.shape[1], last_n)
+            sl_b = stats.last_n_slice(b.moves.shape[1], last_n)
+            paired = a.seed == b.seed
+            r = stats.compare(a.moves[:, sl_a], b.moves[:, sl_b],
+                              a.run_ids if paired else [], b.run_ids if paired else [],
+                              n_boot=n_boot)
+            learner_rows.append({
+                "noise": a.noise, "sigma": a.sigma, "method": a.name, "other": b.learner,
+                "runs": f"{a.moves.shape[0]}/{b.moves.shape[0]}",
+                "mean_lwpr": float(a.moves[:, sl_a].mean()),
+                "mean_other": float(b.moves[:, sl_b].mean()),
+                "reached_lwpr": float(a.reached.mean()), "reached_other": float(b.reached.mean()),
+                **r,
+            })
+    return {"tp": tp_rows, "last": last_rows, "tests": test_rows, "learners": learner_rows}
 
 
 def verdicts(test_rows: List[dict], alpha: float = 0.01) -> List[str]:
@@ -200,14 +252,37 @@ def verdicts(test_rows: List[dict], alpha: float = 0.01) -> List[str]:
         verdict = ""
         if r.get("chapter_p"):
             verdict = " Reproduced." if better and sig["welch_p"] else " Not reproduced."
+        who = f" (learner {r['learner']})" if "learner" in r else ""
         lines.append(
-            f"- noise {r['noise']} ({r['sigma']:g}), {r['naive']} vs {r['integrated']}: "
+            f"- noise {r['noise']} ({r['sigma']:g}), {r['naive']} vs {r['integrated']}{who}: "
             f"{r['mean_naive']:.2f} vs {r['mean_integrated']:.2f} movements per target; "
             f"{what}; Welch p = {_fmt(r['welch_p'], 'welch_p')}, paired t p = "
             f"{_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = {_fmt(r['wilcoxon_p'], 'wilcoxon_p')}"
             f" ({r['n_pairs']} paired runs; mean paired difference, bootstrap 95% CI "
             f"[{_fmt(r['paired_ci_low'])}, {_fmt(r['paired_ci_high'])}]).{chapter}{verdict}")
     return lines or ["- (no naive and integrated cells to compare)"]
+
+
+def learner_verdicts(rows: List[dict], alpha: float = 0.01) -> List[str]:
+    """One line per learner comparison: does the other learner need fewer movements than LWPR
+    with the same method on the same keys (paired t, p < alpha)?"""
+    lines = []
+    for r in rows:
+        if np.isnan(r["paired_p"]) or r["paired_p"] >= alpha:
+            what = "no significant difference (paired t)"
+        elif r["diff"] > 0:
+            what = f"{r['other']} needs fewer movements, significant (paired t)"
+        else:
+            what = f"{r['other']} needs MORE movements, significant (paired t)"
+        lines.append(
+            f"- noise {r['noise']} ({r['sigma']:g}), {r['method']}: lwpr {r['mean_lwpr']:.2f} vs "
+            f"{r['other']} {r['mean_other']:.2f} movements per target; {what}; paired t p = "
+            f"{_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = {_fmt(r['wilcoxon_p'], 'wilcoxon_p')}"
+            f", Welch p = {_fmt(r['welch_p'], 'welch_p')} ({r['n_pairs']} paired runs; mean "
+            f"paired difference, bootstrap 95% CI [{_fmt(r['paired_ci_low'])}, "
+            f"{_fmt(r['paired_ci_high'])}]); reached {r['reached_lwpr']:.3f} vs "
+            f"{r['reached_other']:.3f}.")
+    return lines
 
 
 # --------------------------------------------------------------------------- writers
@@ -279,11 +354,13 @@ def _plots(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
         by_noise.setdefault(f"{c.noise} ({c.sigma:g})", []).append(c)
     for noise, cs in by_noise.items():
         fname = "moves_" + cs[0].noise.replace(" ", "_") + ".png"
-        made.append(plots.moves_per_point([(c.name, c.moves, c.cluster) for c in cs],
+        made.append(plots.moves_per_point([(c.full_name, c.moves, c.cluster) for c in cs],
                                           f"Noise {noise}", os.path.join(out_dir, fname), cap))
-    made.append(plots.run_means({k: [(c.name, c.moves) for c in v] for k, v in by_noise.items()},
+    made.append(plots.run_means({k: [(c.full_name, c.moves) for c in v]
+                                 for k, v in by_noise.items()},
                                 os.path.join(out_dir, "run_means.png"), last_n, cap))
-    sizes = {k: [(c.name, c.n_rfs) for c in v if c.method != "lm"] for k, v in by_noise.items()}
+    sizes = {k: [(c.full_name, c.n_rfs) for c in v if c.method != "lm" and c.learner == "lwpr"]
+             for k, v in by_noise.items()}
     if any(sizes.values()):
         made.append(plots.lwpr_size(sizes, os.path.join(out_dir, "lwpr_size.png")))
     return made
@@ -296,7 +373,7 @@ def overflow_lines(cells: Sequence[Cell]) -> List[str]:
         bad = np.flatnonzero(c.n_overflow > 0)
         if bad.size:
             runs = ", ".join(f"run {int(c.run_ids[i])} ({int(c.n_overflow[i])})" for i in bad)
-            lines.append(f"- noise {c.noise}, {c.name} (max_rfs {c.max_rfs}): {bad.size} of "
+            lines.append(f"- noise {c.noise}, {c.full_name} (max_rfs {c.max_rfs}): {bad.size} of "
                          f"{c.n_overflow.size} runs overflowed: {runs}")
     return lines
 
@@ -314,7 +391,9 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
     tols = sorted({c.tol for c in cells})
     precisions = sorted({c.precision or "unrecorded" for c in cells})
     n_last = stats.last_n_slice(cells[0].moves.shape[1], last_n)
-    over = overflow_lines(cells)
+    over = overflow_lines([c for c in cells if c.learner == "lwpr"])
+    learners = sorted({c.learner for c in cells}, key=lambda n: (
+        LEARNER_ORDER.index(n) if n in LEARNER_ORDER else len(LEARNER_ORDER), n))
     md = [
         "# Reaching results",
         "",
@@ -326,6 +405,9 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
         + ", ".join(f"{t:g}" for t in tols) + " dm; precision: " + ", ".join(precisions),
         f"- Targets per run: {cells[0].moves.shape[1]}; 'last' = the last "
         f"{n_last.stop - n_last.start} targets; runs per cell as in the tables.",
+        f"- Learner: {', '.join(learners)} (docs/learners.md)"
+        + ("; rfs_final of a learner other than LWPR is its size (an MLP: samples in its "
+           "window)." if learners != ["lwpr"] else "."),
         "",
         "## Movements per cluster (Tp totals: per cluster, sum over its targets of the mean "
         "over runs)",
@@ -349,7 +431,7 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
         "",
         "n_overflow of a run counts the RFs its LWPR would have added when every one of its "
         "max_rfs slots was taken (those RFs were not added: the model is not the one an "
-        "unbounded LWPR would learn).",
+        "unbounded LWPR would learn). LWPR cells only (an MLP's window evicts by design).",
         "",
     ]
     md += (over or ["- No run overflowed its RF capacity (n_overflow = 0 in every run)."]) + [""]
@@ -365,6 +447,18 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
         to_markdown(tabs["tests"]),
     ]
     md += ["## The chapter's claim, tested", ""] + verdicts(tabs["tests"]) + [""]
+    if tabs["learners"]:
+        md += [
+            "## Learners: LWPR vs the others on the last targets",
+            "",
+            "Same method, same noise level, same keys (run i's initial set, targets and noise "
+            "draws are those of run i of the other learner): diff = mean(lwpr) - mean(other) "
+            "(> 0: the other learner needs fewer movements); paired t, Wilcoxon and the "
+            "bootstrap CI on the per-seed differences of the per-run means, Welch on the pooled "
+            "counts; reached_*: fraction of all targets reached.",
+            "",
+            to_markdown(tabs["learners"]),
+        ] + learner_verdicts(tabs["learners"]) + [""]
     if figs:
         md += ["## Figures", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
                                     for p in figs] + [""]

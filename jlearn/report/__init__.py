@@ -382,6 +382,8 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
                command: str, sources: Sequence[str]) -> List[str]:
     tabs = tables(cells, last_n=last_n, n_boot=n_boot)
     for name, rows in tabs.items():
+        if name == "learners" and not rows:  # one learner: nothing to compare
+            continue
         write_csv(os.path.join(out_dir, f"{name}.csv"), rows)
         for ext, fn in (("tex", to_latex), ("md", to_markdown)):
             with open(os.path.join(out_dir, f"{name}.{ext}"), "w") as f:

@@ -1,0 +1,5 @@
+- experiment=drive
+- world=random
+- experiment.seeds=4
+- out=results/drive/random
+- progress=false

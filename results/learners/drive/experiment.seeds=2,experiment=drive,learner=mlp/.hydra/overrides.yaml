@@ -1,0 +1,5 @@
+- experiment=drive
+- learner=mlp
+- experiment.seeds=2
+- out=results/learners/drive
+- progress=false

@@ -1,0 +1,5 @@
+- method=integrated
+- learner=lwpr
+- out=results/learners/reach
+- progress=False
+- report.enabled=False

@@ -1,0 +1,5 @@
+- method=naive
+- learner=lwpr
+- out=results/learners/reach
+- progress=False
+- report.enabled=False

@@ -1,0 +1,5 @@
+- method=naive
+- learner=mlp
+- out=results/learners/reach
+- progress=False
+- report.enabled=False

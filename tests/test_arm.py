@@ -376,6 +376,7 @@ def _traced_kinematics():
     return jax.jit(lambda arm, qs: jax.lax.map(lambda q: A.kinematics(arm, q), qs))
 
 
+@pytest.mark.slow
 def test_tool_offset_and_link_lengths_move_the_site(kuka, kuka_eval):
     long_tool = A.load("kuka_lwr", tool_offset=0.25)
     assert long_tool != kuka and hash(long_tool) != hash(kuka)
@@ -413,6 +414,7 @@ def test_select_needs_arms_of_one_structure(kuka):
         A.select(True, kuka, A.load("planar3"))
 
 
+@pytest.mark.slow
 def test_measure_pose_noise(kuka, ref_R):
     from scipy.spatial.transform import Rotation
     q = jnp.asarray([0.3, 0.5, -0.2, -1.0, 0.4, 0.7, -0.3])

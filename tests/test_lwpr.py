@@ -242,6 +242,7 @@ def test_cross_figure():
     assert int(st.n_updates) == 10000
 
 
+@pytest.mark.slow
 def test_float32_cross_close_to_float64():
     cfg, st64 = _cross_fit()
     G, _ = ds.cross_grid()
@@ -354,6 +355,7 @@ def _tree_rel(a, b):
                float(np.any(np.asarray(x) != np.asarray(y))) for x, y in zip(la, lb))
 
 
+@pytest.mark.slow
 def test_jit_equals_eager():
     cfg, _, _, st, _, Xt = _run_case("cross_full_meta")
     kw, Xs, Ys, _ = _case("cross_full_meta")

@@ -153,6 +153,17 @@ def _chapter(sigma: float) -> Optional[Dict[str, tuple]]:
     return None
 
 
+def _compare_last(a, b, last_n: int, n_boot: int):
+    """(slice of a's last targets, b's, stats.compare of the two), paired by run id where
+    the cells share their seed."""
+    sl_a = stats.last_n_slice(a.moves.shape[1], last_n)
+    sl_b = stats.last_n_slice(b.moves.shape[1], last_n)
+    paired = a.seed == b.seed
+    return sl_a, sl_b, stats.compare(a.moves[:, sl_a], b.moves[:, sl_b],
+                                     a.run_ids if paired else [], b.run_ids if paired else [],
+                                     n_boot=n_boot)
+
+
 def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dict[str, list]:
     """The report's tables as lists of row dicts: tp, last, tests (naive vs integrated, within
     a learner) and learners (each learner against LWPR, within a method)."""
@@ -194,12 +205,7 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
             if b.method != "integrated" or (b.sweep, b.tag, b.learner) != (
                     a.sweep, a.tag, a.learner) or not np.isclose(a.sigma, b.sigma):
                 continue
-            sl_a = stats.last_n_slice(a.moves.shape[1], last_n)
-            sl_b = stats.last_n_slice(b.moves.shape[1], last_n)
-            paired = a.seed == b.seed
-            r = stats.compare(a.moves[:, sl_a], b.moves[:, sl_b],
-                              a.run_ids if paired else [], b.run_ids if paired else [],
-                              n_boot=n_boot)
+            sl_a, sl_b, r = _compare_last(a, b, last_n, n_boot)
             row = {"noise": a.noise, "sigma": a.sigma}
             if several:
                 row["learner"] = a.learner
@@ -218,12 +224,7 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
             if b.learner == "lwpr" or (b.sweep, b.tag, b.label) != (a.sweep, a.tag, a.label) \
                     or not np.isclose(a.sigma, b.sigma):
                 continue
-            sl_a = stats.last_n_slice(a.moves.shape[1], last_n)
-            sl_b = stats.last_n_slice(b.moves.shape[1], last_n)
-            paired = a.seed == b.seed
-            r = stats.compare(a.moves[:, sl_a], b.moves[:, sl_b],
-                              a.run_ids if paired else [], b.run_ids if paired else [],
-                              n_boot=n_boot)
+            sl_a, sl_b, r = _compare_last(a, b, last_n, n_boot)
             learner_rows.append({
                 "noise": a.noise, "sigma": a.sigma, "method": a.name, "other": b.learner,
                 "runs": f"{a.moves.shape[0]}/{b.moves.shape[0]}",
@@ -481,15 +482,23 @@ def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 1
     if int(n_boot) < 1:
         raise ReportError(f"n_boot must be >= 1, got {n_boot!r}")
     cells = load_cells(paths)
+    return write_atomically(out_dir, lambda tmp, srcs: _write_all(
+        cells, tmp, last_n, n_boot, plots, command or "jlearn-report " + " ".join(paths), srcs),
+        [c.source for c in cells])
+
+
+def write_atomically(out_dir: str, write, sources: Sequence[str]) -> Dict[str, str]:
+    """Run write(tmp, srcs) into a temporary folder beside out_dir, then rename it into
+    place: out_dir holds either its previous contents or all of the new ones. srcs: the
+    folders of `sources` relative to out_dir; write returns the names it wrote."""
     out_dir = os.path.abspath(out_dir)
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
-    srcs = sorted({os.path.relpath(os.path.dirname(c.source), out_dir) for c in cells})
+    srcs = sorted({os.path.relpath(os.path.dirname(s), out_dir) for s in sources})
     tmp = tempfile.mkdtemp(prefix=".report-", dir=parent)
     os.chmod(tmp, 0o755)
     try:
-        names = _write_all(cells, tmp, last_n, n_boot, plots,
-                           command or "jlearn-report " + " ".join(paths), srcs)
+        names = write(tmp, srcs)
         old = None
         if os.path.exists(out_dir):
             old = tempfile.mkdtemp(prefix=".report-old-", dir=parent)

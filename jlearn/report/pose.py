@@ -23,16 +23,14 @@ import argparse
 import dataclasses
 import json
 import os
-import shutil
 import sys
-import tempfile
 import time
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
 from jlearn import results, stats
-from jlearn.report import ReportError, find_results, to_markdown, write_csv
+from jlearn.report import ReportError, find_results, to_markdown, write_atomically, write_csv
 
 EXPERIMENT = "reach_pose"
 PER_TARGET = ("moves", "probes", "pos_error", "ang_error", "true_pos_error", "true_ang_error",
@@ -435,26 +433,10 @@ def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 1
     if int(n_boot) < 1:
         raise ReportError(f"n_boot must be >= 1, got {n_boot!r}")
     cells = load_cells(paths)
-    out_dir = os.path.abspath(out_dir)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    srcs = sorted({os.path.relpath(os.path.dirname(c.source), out_dir) for c in cells})
-    tmp = tempfile.mkdtemp(prefix=".report-", dir=parent)
-    os.chmod(tmp, 0o755)
-    try:
-        names = _write_all(cells, tmp, last_n, n_boot, plots,
-                           command or "python -m jlearn.report.pose " + " ".join(paths), srcs)
-        old = None
-        if os.path.exists(out_dir):
-            old = tempfile.mkdtemp(prefix=".report-old-", dir=parent)
-            os.rename(out_dir, os.path.join(old, "report"))
-        os.rename(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return {n: os.path.join(out_dir, n) for n in names}
+    return write_atomically(out_dir, lambda tmp, srcs: _write_all(
+        cells, tmp, last_n, n_boot, plots,
+        command or "python -m jlearn.report.pose " + " ".join(paths), srcs),
+        [c.source for c in cells])
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

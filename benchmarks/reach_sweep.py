@@ -1,6 +1,9 @@
 """Wall time of the reaching sweep (jlearn.reach.run_batch), compile and run apart.
 
 Modes (combinable):
+  --app           the `jlearn` command itself (the default sweep and its report), end to
+                  end in a subprocess: with an empty compilation cache, then warm; with
+                  --old REV the same for a git worktree of REV, alternated, in one run
   default         the paper sweep: lm, naive, integrated (hybrid), integrated
                   jacobian=hybrid_once and jacobian=model x 3 noise levels x 10
                   runs x 200 targets, end to end including compile, plus sanity
@@ -9,6 +12,9 @@ Modes (combinable):
   --runs 10,100   wall time for that many runs per cell (cell = method x sigma).
   --devices 1,2,4 the --runs sizes (default 1000,10000) sharded over the first
                   N local devices (multi-GPU scaling, issue 6).
+
+--lanes vmap,loop times each variant with the lanes advancing in lockstep and in
+one loop per lane (jlearn.lanes; run_batch's "auto" picks per backend and method).
 
 Writes a Markdown table to results/bench/reach_sweep_<platform>.md.
 """
@@ -19,13 +25,17 @@ import argparse
 import datetime
 import os
 import platform
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jlearn import lanes as lanes_lib
 from jlearn import reach
 from machine import cpu_model
 
@@ -59,22 +69,25 @@ def machine() -> list[str]:
 CPU_TIMES = []  # (compile, run) process CPU seconds of each timed_batch call
 
 
-def timed_batch(cfg, keys, sigmas, devices=None):
+def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
     """(compile_s, run_s, result): AOT-compile run_batch's programs (initial
     states, a chunk of movements, results), then drive the chunks as
     run_batch does (wall seconds; process CPU seconds are appended to
-    CPU_TIMES, a load-independent check on a shared machine)."""
+    CPU_TIMES, a load-independent check on a shared machine). lanes as in
+    run_batch ("auto" resolves as there)."""
     shard = devices is None or len(devices) > 1
     T = cfg.n_targets
     with reach._precision(cfg):
         k, s, R = reach.place(keys, sigmas, shard=shard, devices=devices)
         if devices is not None and len(devices) == 1:
             k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])
+        n_dev = len(k.sharding.device_set) if hasattr(k, "sharding") else 1
+        mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
         t0, p0 = time.perf_counter(), time.process_time()
         init = reach._batch_init.lower(cfg, k, s).compile()
         st = init(k, s)
         chunk = jnp.asarray(reach.CHUNK_MOVES, jnp.int32)
-        advance = reach._advance.lower(cfg, chunk, st).compile()
+        advance = reach._advance.lower(cfg, chunk, st, mode).compile()
         result = reach._batch_result.lower(cfg, st).compile()
         t1, p1 = time.perf_counter(), time.process_time()
         while True:
@@ -112,8 +125,61 @@ def welch_paired(res_a, res_b, lines):
         lines.append(f"| {sg} | {a.mean():.2f} | {b.mean():.2f} | {w.pvalue:.2g} | {p.pvalue:.2g} |")
 
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _jlearn(tree, out, cache, extra=()):
+    """Wall seconds of `python -m jlearn out=OUT jax.cache_dir=CACHE` run in tree (its own
+    code and configs), progress bars on as a user sees them; the log is kept beside out."""
+    env = dict(os.environ, PYTHONPATH=tree)
+    cmd = [sys.executable, "-m", "jlearn", f"out={out}", f"jax.cache_dir={cache}", *extra]
+    t0 = time.perf_counter()
+    with open(out + ".log", "w") as log:
+        rc = subprocess.run(cmd, cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
+    dt = time.perf_counter() - t0
+    if rc != 0:
+        raise RuntimeError(f"{' '.join(cmd)} in {tree} failed (rc {rc}); see {out}.log")
+    return dt
+
+
+def app_times(old, reps, lines, flush):
+    """The default sweep end to end: for each code tree an empty cache (cold), then the
+    same cache with a fresh output folder (warm); trees alternated, reps times."""
+    tmp = tempfile.mkdtemp(prefix="jlearn-bench-")
+    trees = [("this tree", ROOT)]
+    wt = None
+    if old:
+        wt = os.path.join(tmp, "old")
+        subprocess.run(["git", "-C", ROOT, "worktree", "add", "--detach", wt, old], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        rev = subprocess.run(["git", "-C", wt, "rev-parse", "--short", "HEAD"], check=True,
+                             capture_output=True, text=True).stdout.strip()
+        trees.append((f"old ({rev})", wt))
+    lines += ["## `jlearn` end to end (the default sweep and its report, progress bars on)", "",
+              "| code | repeat | empty cache (s) | warm cache (s) |", "|---|---|---:|---:|"]
+    try:
+        for i in range(reps):
+            for label, tree in (trees if i % 2 == 0 else trees[::-1]):
+                cache = os.path.join(tmp, f"cache-{i}-{len(label)}")
+                cold = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache)
+                warm = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache)
+                lines.append(f"| {label} | {i + 1} | {cold:.1f} | {warm:.1f} |")
+                print(lines[-1], flush=True)
+                flush()
+    finally:
+        if wt:
+            subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", wt],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        shutil.rmtree(tmp, ignore_errors=True)
+    lines.append("")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--app", action="store_true", help="time the `jlearn` command end to end")
+    ap.add_argument("--old", default="", help="with --app: also a git worktree of this revision")
+    ap.add_argument("--app-reps", type=int, default=1)
+    ap.add_argument("--lanes", default="auto", help="comma list of auto, vmap, loop")
     ap.add_argument("--no-sweep", action="store_true", help="skip the 10-run chapter sweep")
     ap.add_argument("--sweep-runs", type=int, default=10)
     ap.add_argument("--runs", default="", help="comma list of runs per cell to time, e.g. 10,100,1000,10000")
@@ -145,6 +211,10 @@ def main(argv=None):
             for p in precisions for m in methods}
     sig = jnp.asarray(SIGMAS)
     lines = ["# Reaching sweep: wall time", ""] + [x for x in machine() if x] + [""]
+    modes = [lanes_lib.check(m) for m in args.lanes.split(",") if m]
+
+    if args.app:
+        app_times(args.old, args.app_reps, lines, flush)
 
     if not args.no_sweep:
         R = args.sweep_runs
@@ -155,16 +225,22 @@ def main(argv=None):
                   "|---|---|---|---|---|"]
         results, tc, tr = {}, 0.0, 0.0
         t_all = time.perf_counter()
+        by_mode = {}
         for m, cfg in cfgs.items():
-            c, r, res = timed_batch(cfg, keys, sig)
-            results[m] = res
-            tc, tr = tc + c, tr + r
-            pc, pr = CPU_TIMES[-1]
-            lines.append(f"| {m} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
-            print(lines[-1], flush=True)
-            flush()
+            for lm_ in modes:
+                c, r, res = timed_batch(cfg, keys, sig, lanes=lm_)
+                mode = lanes_lib.resolve(lm_, cfg.learns)
+                results.setdefault(m, res)
+                by_mode.setdefault(m, {})[mode] = res
+                if lm_ == modes[0]:
+                    tc, tr = tc + c, tr + r
+                pc, pr = CPU_TIMES[-1]
+                tag = f" [{lm_ if lm_ == mode else f'{lm_}: {mode}'}]" if len(modes) > 1 or lm_ != "auto" else ""
+                lines.append(f"| {m}{tag} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
+                print(lines[-1], flush=True)
+                flush()
         t_all = time.perf_counter() - t_all
-        pcs = np.sum(CPU_TIMES[-len(cfgs):], axis=0)
+        pcs = np.sum(CPU_TIMES[::len(modes)][-len(cfgs):], axis=0)
         lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
                   f"{pcs[0]:.1f} / {pcs[1]:.1f} |", "",
                   "Sanity figures (mean over runs; CI over runs of the per-run mean; Tp = movements "
@@ -174,6 +250,17 @@ def main(argv=None):
                   "|---|---|---|---|---|---|---|"]
         for m, res in results.items():
             sanity(m, res, lines)
+        pairs = [(m, d["vmap"], d["loop"]) for m, d in by_mode.items() if {"vmap", "loop"} <= set(d)]
+        if pairs:
+            lines += ["", "The same runs with the lanes in lockstep (vmap) and one loop per lane "
+                      "(loop): fraction of targets whose movement count is equal, largest "
+                      "difference of a final error, and movements per target of each:", "",
+                      "| variant | moves equal | max error difference | moves/target vmap | loop |",
+                      "|---|---:|---:|---:|---:|"]
+            for m, a, b in pairs:
+                lines.append(f"| {m} | {np.mean(a.moves == b.moves):.4f} | "
+                             f"{np.max(np.abs(a.error - b.error)):.2g} | {a.moves.mean():.3f} | "
+                             f"{b.moves.mean():.3f} |")
         for p in precisions:
             suffix = f" {p}" if len(precisions) > 1 else ""
             a, b = results.get("naive" + suffix), results.get("integrated" + suffix)
@@ -192,10 +279,13 @@ def main(argv=None):
             for m, cfg in cfgs.items():
                 if R >= 10000 and m.split(" ")[0] not in big_methods:
                     continue
-                c, r, _ = timed_batch(cfg, keys, sig)
-                lines.append(f"| {m} | {R} | {c:.1f} | {r:.2f} | {1e3 * r / (R * len(SIGMAS)):.2f} |")
-                print(lines[-1], flush=True)
-                flush()
+                for lm_ in modes:
+                    c, r, _ = timed_batch(cfg, keys, sig, lanes=lm_)
+                    tag = f" [{lanes_lib.resolve(lm_, cfg.learns)}]"
+                    lines.append(f"| {m}{tag} | {R} | {c:.1f} | {r:.2f} | "
+                                 f"{1e3 * r / (R * len(SIGMAS)):.2f} |")
+                    print(lines[-1], flush=True)
+                    flush()
         lines.append("")
 
     if args.devices:

@@ -39,6 +39,7 @@ hydra:
           - hydra/launcher
           - hydra.launcher.n_jobs
           - progress
+          - lanes
           - resume
           - lock_timeout
           - report.enabled
@@ -66,6 +67,10 @@ hydra:
       each job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;
       `default` when it has none), the report in <out>/report/. `out=DIR` writes
       elsewhere (the committed references: the commands in results/*/README.md).
+
+      Lanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap) or each
+      in its own loop (lanes=loop); lanes=auto (default) loops for the learning methods on
+      a CPU and runs lockstep elsewhere (jlearn.lanes).
 
       Resume: rerun the same command and jobs whose results pass their checks (same
       config and code, shapes, value sanity) are skipped; a failing file is redone and

@@ -45,7 +45,7 @@ DEFAULT_JOB = "default"  # folder of a job without overrides
 BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"
 # Nodes that change neither the numbers nor the job's identity (not in the signature).
 NEUTRAL_KEYS = ("hydra", "progress", "report", "jax", "resume", "out", "sweep_name",
-                "lock_timeout")
+                "lock_timeout", "lanes")
 # The message mujoco.mjx prints when its optional Warp backend is not installed.
 _NO_WARP = re.compile(r"Failed to import (mujoco_)?warp: No module named '(warp|mujoco_warp)'")
 
@@ -112,10 +112,17 @@ class JaxConf:
     cache_dir: Optional[str] = "~/.cache/jlearn/jax"  # persistent compilation cache; null: off
     preallocate: Optional[bool] = None  # null: false under multi-process launchers
     x64: bool = False  # the driving scenario's float64 (reaching: experiment.precision)
+    # XLA's CPU fusion emitters; null: off for experiment=reach_pose (with them one
+    # kinematics pass of the 7-DoF arm took 33 ms on the 2-core VM, without 0.37 ms:
+    # results/bench/reach_pose_sweep_cpu.md), on (XLA's default) for the others, whose
+    # committed arrays were made with them.
+    cpu_fusion_emitters: Optional[bool] = None
 
     def __post_init__(self):
         _check(self.platforms is None or bool(self.platforms), "jax.platforms", self.platforms,
                "a platform list such as cpu or cuda, or null")
+        _check(self.cpu_fusion_emitters in (None, True, False), "jax.cpu_fusion_emitters",
+               self.cpu_fusion_emitters, "true, false or null")
 
 
 # --------------------------------------------------------------------------- generated schemas
@@ -337,6 +344,7 @@ class JLearnConf:
     sweep_name: str = "paper"
     out: str = "outputs/${experiment.name}/${sweep_name}"  # where the jobs and report go
     progress: bool = True
+    lanes: str = "auto"  # how a job's runs advance: auto | vmap | loop (jlearn.lanes)
     resume: bool = True  # skip a job whose results (same config and code) pass the checks
     lock_timeout: float = -1.0  # seconds to wait for a job folder another process holds; -1: wait
 
@@ -381,6 +389,9 @@ def validate(cfg: DictConfig) -> None:
     NoiseConf(**_plain(cfg.noise))
     ReportConf(**_plain(cfg.report))
     JaxConf(**_plain(cfg.jax))
+    from jlearn import lanes as lanes_lib
+
+    _check(cfg.lanes in lanes_lib.LANES, "lanes", cfg.lanes, f"one of {lanes_lib.LANES}")
     for (k, node), extras in EXTRAS.items():
         if k != kind:
             continue
@@ -452,6 +463,13 @@ def to_drive_config(cfg: DictConfig):
     if _kind(cfg) != "drive":
         raise ConfigError(f"experiment.name is {cfg.experiment.name!r}, not drive")
     return experiment_config(cfg)
+
+
+def lanes_mode(lanes: str, learns: bool) -> str:
+    """The lanes mode a job ran with ("auto" resolved for this backend; jlearn.lanes)."""
+    from jlearn import lanes as lanes_lib
+
+    return lanes_lib.resolve(lanes, learns)
 
 
 def run_keys(seed: int, first_run: int, runs: int):
@@ -580,13 +598,28 @@ def job_tag() -> str:
     return ",".join(sorted(keep))
 
 
-def setup_jax(jc: JaxConf, launcher: Optional[str] = None) -> None:
-    """Memory, platform and persistent-cache settings; the env vars only act before a backend
-    starts.
+NO_CPU_FUSION_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def cpu_fusion_flag(enabled: Optional[bool], kind: Optional[str]) -> None:
+    """Turn XLA's CPU fusion emitters off through XLA_FLAGS where `enabled` is false, or
+    null for the pose experiment (JaxConf.cpu_fusion_emitters); acts before a backend
+    starts, and a flag already in XLA_FLAGS wins."""
+    off = enabled is False or (enabled is None and kind == "reach_pose")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if off and "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {NO_CPU_FUSION_EMITTERS}".strip()
+
+
+def setup_jax(jc: JaxConf, launcher: Optional[str] = None, kind: Optional[str] = None) -> None:
+    """Memory, platform, CPU code generation and persistent-cache settings; the env vars
+    only act before a backend starts.
 
     Under a multi-process launcher (anything but the basic one) XLA does not preallocate
     GPU memory unless jax.preallocate says so. The cache dir is left alone if already set.
+    kind: the experiment (reach | reach_pose | drive), for jax.cpu_fusion_emitters.
     """
+    cpu_fusion_flag(jc.cpu_fusion_emitters, kind)
     if launcher is None:
         hc = _hydra_cfg()
         launcher = hc.launcher.get("_target_", BASIC_LAUNCHER) if hc is not None else None
@@ -692,7 +725,8 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     sigmas = np.asarray(cfg.noise.levels, dtype=float)
     bar, progress = _progress_bar(f"{label} targets", cfg.progress)
     t0 = time.time()
-    res = reach.run_batch(rcfg, keys, sigmas, progress=progress if cfg.progress else None)
+    res = reach.run_batch(rcfg, keys, sigmas, progress=progress if cfg.progress else None,
+                          lanes=cfg.lanes)
     arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
     elapsed = time.time() - t0
     bar.close()
@@ -703,9 +737,11 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "run_ids": ids.tolist(), "seed": int(e.seed), "max_moves": int(rcfg.max_moves),
         "tol": float(rcfg.tol), "n_targets": expect["T"], "max_rfs": int(rcfg.lwpr.max_rfs),
         "signature": sig, "config": _asdict(rcfg), "elapsed_s": elapsed,
+        "lanes": lanes_mode(cfg.lanes, rcfg.learns),
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "xla_preallocate": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE"),
+        "xla_flags": os.environ.get("XLA_FLAGS"),
         "compilation_cache": jax.config.jax_compilation_cache_dir,
     }
     arrays["keys"] = np.asarray(jax.random.key_data(keys) if jax.dtypes.issubdtype(
@@ -747,7 +783,8 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     sigmas = np.asarray(cfg.noise.levels, dtype=float)
     bar, progress = _progress_bar(f"{label} targets", cfg.progress)
     t0 = time.time()
-    res = reach_pose.run_batch(pcfg, keys, sigmas, progress=progress if cfg.progress else None)
+    res = reach_pose.run_batch(pcfg, keys, sigmas, progress=progress if cfg.progress else None,
+                               lanes=cfg.lanes)
     arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
     elapsed = time.time() - t0
     bar.close()
@@ -759,7 +796,8 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "n_targets": expect["T"], "n_joints": expect["n"], "max_moves": expect["max_moves"],
         "tol": expect["tol"], "tol_angle": expect["tol_angle"],
         "oracle_iterations": expect["oracle_iterations"], "signature": sig,
-        "config": _asdict(pcfg), "elapsed_s": elapsed, "jax_version": jax.__version__,
+        "config": _asdict(pcfg), "elapsed_s": elapsed, "lanes": lanes_mode(cfg.lanes, pcfg.learns),
+        "xla_flags": os.environ.get("XLA_FLAGS"), "jax_version": jax.__version__,
         "backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
@@ -826,7 +864,7 @@ def run_job(cfg: DictConfig) -> Dict[str, Any]:
     """Validate, then run the experiment in its locked job folder."""
     kind = _kind(cfg)
     validate(cfg)
-    setup_jax(JaxConf(**_plain(cfg.jax)))  # before anything starts a backend
+    setup_jax(JaxConf(**_plain(cfg.jax)), kind=kind)  # before anything starts a backend
     import_mjx()
     out_dir = job_dir(cfg)
     import filelock
@@ -897,7 +935,8 @@ class JLearnCallback(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
-            setup_jax(JaxConf(**_plain(config.jax)), config.hydra.launcher.get("_target_"))
+            setup_jax(JaxConf(**_plain(config.jax)), config.hydra.launcher.get("_target_"),
+                      _kind(config))
             experiment_config(config)
         except ConfigError as e:
             raise SystemExit(f"jlearn: invalid config: {e}") from None
@@ -908,7 +947,7 @@ class JLearnCallback(Callback):
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
-            setup_jax(JaxConf(**_plain(config.jax)), BASIC_LAUNCHER)
+            setup_jax(JaxConf(**_plain(config.jax)), BASIC_LAUNCHER, _kind(config))
             experiment_config(config)
         except ConfigError as e:
             raise SystemExit(f"jlearn: invalid config: {e}") from None

@@ -29,6 +29,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jlearn import arm as arm_lib
+from jlearn import lanes as lanes_lib
 from jlearn import learner as learner_lib
 from jlearn import lm
 from jlearn import lwpr
@@ -743,23 +744,20 @@ def _batch_init(cfg: ReachConfig, keys, sigmas) -> _State:
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _advance(cfg: ReachConfig, k, s: _State):
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap"):
     """Up to k movements of every lane, fewer if all lanes finish first:
-    (state, targets done by the slowest lane); k is traced. A finished lane keeps stepping
-    (lanes of a vmap do the same work anyway) but records nothing more (see
-    _move), so no select over the whole state is needed and the result does
-    not depend on how the loop is cut into chunks."""
+    (state, targets done by the slowest lane); k is traced. lanes: "vmap"
+    (lockstep) or "loop" (each lane its own loop; jlearn.lanes). A finished lane
+    records nothing more (see _move), so the result does not depend on how the
+    loop is cut into chunks."""
     T = cfg.n_targets
-    step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
-                             _lanes(functools.partial(_start, cfg)))
-
-    def body(c):
-        i, s = c
-        return i + 1, step(s)
-
-    _, s = jax.lax.while_loop(lambda c: (c[0] < k) & jnp.any(c[1].t < T), body,
-                              (jnp.asarray(0, jnp.int32), s))
+    if lanes == "loop":
+        s = lanes_lib.loop(functools.partial(_step, cfg), lambda st: st.t < T, k, s)
+    else:
+        step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
+                                 _lanes(functools.partial(_start, cfg)))
+        s = lanes_lib.lockstep(step, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
@@ -794,7 +792,8 @@ def place(keys, sigmas, shard="auto", devices=None):
 
 
 def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
-              shard="auto", devices=None, chunk: int = CHUNK_MOVES) -> ReachResult:
+              shard="auto", devices=None, chunk: int = CHUNK_MOVES,
+              lanes: str = "auto") -> ReachResult:
     """Runs for every (sigma, key): ReachResult with leading axes (S, R), on the host.
 
     The host drives the batched movement loop in compiled chunks of up to
@@ -807,8 +806,11 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
     Everything runs in cfg.precision. With several local devices
     (shard="auto"; False disables) the run axis is split over a 1-D mesh: R
     is padded to a multiple of the device count, keys are sharded, sigmas
-    replicated, and the results gathered and stripped.
+    replicated, and the results gathered and stripped. lanes: how the lanes
+    advance, "vmap" (lockstep), "loop" (one loop per lane) or "auto" (loop for
+    the learning methods on a single CPU device; jlearn.lanes).
     """
+    lanes_lib.check(lanes)
     _check_sigma(sigmas)
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk={chunk!r}: must be an integer >= 1 (movements per compiled chunk)")
@@ -817,11 +819,13 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
         keys, sigmas, R = place(keys, sigmas, shard, devices)
         if devices is not None and len(devices) == 1:
             keys, sigmas = jax.device_put(keys, devices[0]), jax.device_put(sigmas, devices[0])
+        n_dev = len(keys.sharding.device_set) if hasattr(keys, "sharding") else 1
+        mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
         s = _batch_init(cfg, keys, sigmas)
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:
-            s, tmin = _advance(cfg, k, s)
+            s, tmin = _advance(cfg, k, s, mode)
             tmin = int(tmin)
             if tmin >= T:
                 break

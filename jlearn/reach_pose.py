@@ -52,6 +52,7 @@ import numpy as np
 
 from jlearn import arm as arm_lib
 from jlearn import ik, learner, lm, lwpr, reach
+from jlearn import lanes as lanes_lib
 from jlearn import pose as so3
 
 METHODS = ("lm", "naive", "integrated")
@@ -683,21 +684,19 @@ def _batch_init(cfg: PoseConfig, keys, sigmas) -> _State:
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _advance(cfg: PoseConfig, k, s: _State):
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap"):
     """Up to k movements of every lane (fewer if all finish first): (state, targets done
-    by the slowest lane). A finished lane keeps stepping but records nothing more, so the
-    result does not depend on how the loop is cut into chunks."""
+    by the slowest lane). lanes: "vmap" (lockstep) or "loop" (each lane its own loop;
+    jlearn.lanes). A finished lane records nothing more, so the result does not depend
+    on how the loop is cut into chunks."""
     T = cfg.n_targets
-    step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
-                             _lanes(functools.partial(_start, cfg)))
-
-    def body(c):
-        i, s = c
-        return i + 1, step(s)
-
-    _, s = jax.lax.while_loop(lambda c: (c[0] < k) & jnp.any(c[1].t < T), body,
-                              (jnp.asarray(0, jnp.int32), s))
+    if lanes == "loop":
+        s = lanes_lib.loop(functools.partial(_step, cfg), lambda st: st.t < T, k, s)
+    else:
+        step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
+                                 _lanes(functools.partial(_start, cfg)))
+        s = lanes_lib.lockstep(step, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
@@ -709,14 +708,17 @@ def _batch_result(cfg: PoseConfig, s: _State, keys) -> PoseResult:
 
 
 def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
-              chunk: int = CHUNK_MOVES) -> PoseResult:
+              chunk: int = CHUNK_MOVES, lanes: str = "auto") -> PoseResult:
     """Runs for every (sigma, key): PoseResult with leading axes (S, R), on the host.
 
     The host drives the batched movement loop in compiled chunks of up to `chunk`
     movements of every lane (sigma and chunk traced: new noise levels do not recompile);
     progress(targets_done_min, targets_total) is called between chunks and at the end.
+    lanes: "vmap" (lockstep), "loop" (one loop per lane) or "auto" (loop for the learning
+    methods on a CPU; jlearn.lanes).
     """
     _check_cfg(cfg)
+    lanes_lib.check(lanes)
     _check_sigma(sigmas)
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk={chunk!r}: must be an integer >= 1 (movements per compiled chunk)")
@@ -724,11 +726,12 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
     with _precision(cfg):
         sigmas = jnp.asarray(sigmas, cfg.dtype).reshape(-1)
         keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
+        mode = lanes_lib.resolve(lanes, cfg.learns)
         s = _batch_init(cfg, keys, sigmas)
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:
-            s, tmin = _advance(cfg, k, s)
+            s, tmin = _advance(cfg, k, s, mode)
             tmin = int(tmin)
             if tmin >= T:
                 break

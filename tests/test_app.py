@@ -368,7 +368,7 @@ def fake_arrays(S, R, T, max_moves, tol, seed=0):
 def fake_batch(monkeypatch):
     calls = []
 
-    def run_batch(cfg, keys, sigmas, progress=None):
+    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto"):
         calls.append(cfg)
         a = fake_arrays(len(sigmas), len(keys), cfg.n_targets, cfg.max_moves, cfg.tol,
                         seed=len(calls))
@@ -576,3 +576,27 @@ def test_code_files_follow_each_experiments_imports():
         ".xml") or f == "models/planar3.xml"]
     with pytest.raises(ValueError, match="'nope'"):
         app.code_files("nope")
+
+
+def test_cpu_fusion_flag_follows_the_experiment(monkeypatch):
+    """jax.cpu_fusion_emitters: null turns XLA's CPU fusion emitters off for the pose
+    experiment only; false turns them off anywhere; a setting already in XLA_FLAGS wins."""
+    for enabled, kind, want_off in ((None, "reach_pose", True), (None, "reach", False),
+                                    (None, "drive", False), (False, "reach", True),
+                                    (True, "reach_pose", False)):
+        monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+        app.cpu_fusion_flag(enabled, kind)
+        flags = os.environ["XLA_FLAGS"]
+        assert flags.startswith("--xla_dump_to=/tmp/x")
+        assert (app.NO_CPU_FUSION_EMITTERS in flags) == want_off, (enabled, kind, flags)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    app.cpu_fusion_flag(None, "reach_pose")
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    with pytest.raises(app.ConfigError, match="jax.cpu_fusion_emitters"):
+        app.JaxConf(cpu_fusion_emitters="off")
+
+
+def test_lanes_value_is_checked_with_the_config():
+    app.validate(_compose(["lanes=loop"]))
+    with pytest.raises(app.ConfigError, match="lanes must be one of"):
+        app.validate(_compose(["lanes=lockstep"]))

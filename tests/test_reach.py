@@ -184,6 +184,31 @@ def test_every_joint_stays_in_minus_pi_pi_under_wrap_all(hybrid_trace):
     np.testing.assert_allclose(w, [np.pi, np.pi, 7.0 - 2 * np.pi, -7.0 + 2 * np.pi], atol=1e-12)
 
 
+@pytest.mark.slow
+def test_loop_lanes_equal_single_runs_and_vmap_lanes():
+    """lanes="loop" and "vmap" both give each lane the run `run` gives: movement for
+    movement, and floats up to the rounding of differently compiled programs."""
+    cfg = reach.ReachConfig(method="integrated", **LEARN)
+    keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+    loop = reach.run_batch(cfg, keys, (SIGMA_REF,), chunk=40, lanes="loop")
+    vm = reach.run_batch(cfg, keys, (SIGMA_REF,), chunk=40, lanes="vmap")
+    for j, seed in enumerate((3, 4)):
+        single = _run(cfg, seed)
+        for name, a, lane, other in zip(reach.ReachResult._fields, single, loop, vm):
+            a = np.asarray(a)
+            for b in (lane[0, j], other[0, j]):
+                if np.issubdtype(a.dtype, np.floating):
+                    np.testing.assert_allclose(b, a, rtol=0, atol=1e-6, err_msg=name)
+                else:
+                    np.testing.assert_array_equal(b, a, err_msg=name)
+
+
+def test_lanes_value_is_checked_before_compiling():
+    cfg = reach.ReachConfig(method="naive", **LEARN)
+    with pytest.raises(ValueError, match="lanes='lockstep'"):
+        reach.run_batch(cfg, jax.random.split(jax.random.PRNGKey(0), 2), (0.01,), lanes="lockstep")
+
+
 def test_run_equals_its_batch_lane_in_float64():
     cfg = reach.ReachConfig(method="integrated", **LEARN)
     keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
@@ -337,7 +362,8 @@ SIGMAS = (0.005, 0.03)
 def learnt(request):
     method, jk = request.param
     cfg = reach.ReachConfig(method=method, jacobian=jk, **SMALL)
-    return cfg, reach.run_batch(cfg, KEYS, SIGMAS)
+    # lockstep lanes: the program the golden file was recorded with
+    return cfg, reach.run_batch(cfg, KEYS, SIGMAS, lanes="vmap")
 
 
 def test_batch_shapes_and_invariants(learnt):

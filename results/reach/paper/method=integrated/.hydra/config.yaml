@@ -87,7 +87,7 @@ noise:
   - medium
   - high
 report:
-  enabled: true
+  enabled: false
   last_n: 100
   n_boot: 10000
   plots: true
@@ -96,8 +96,10 @@ jax:
   cache_dir: ~/.cache/jlearn/jax
   preallocate: null
   x64: false
+  cpu_fusion_emitters: null
 sweep_name: paper
 out: results/reach/paper
 progress: false
+lanes: auto
 resume: true
 lock_timeout: -1.0

@@ -1,3 +1,4 @@
 - method=integrated
 - out=results/reach/paper
 - progress=False
+- report.enabled=False

@@ -1,3 +1,4 @@
 - method=integrated_model
 - out=results/reach/paper
 - progress=False
+- report.enabled=False

@@ -1,3 +1,4 @@
 - method=integrated_once
 - out=results/reach/paper
 - progress=False
+- report.enabled=False

@@ -1,3 +1,4 @@
 - method=lm
 - out=results/reach/paper
 - progress=False
+- report.enabled=False

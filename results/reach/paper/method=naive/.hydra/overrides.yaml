@@ -1,3 +1,4 @@
 - method=naive
 - out=results/reach/paper
 - progress=False
+- report.enabled=False

@@ -1,0 +1,5 @@
+- method=integrated
+- out=results/reach_pose/precision
+- progress=False
+- experiment.runs=100
+- report.enabled=False

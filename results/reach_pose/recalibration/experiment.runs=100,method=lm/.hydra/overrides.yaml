@@ -1,0 +1,5 @@
+- method=lm
+- out=results/reach_pose/recalibration
+- progress=False
+- experiment.runs=100
+- report.enabled=False

@@ -706,6 +706,22 @@ def _asdict(obj) -> Any:
     return obj
 
 
+def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
+    """A reaching job's runs: (keys, run ids, sigmas, arrays, seconds) of
+    run_batch(ecfg, keys, sigmas) with the job's keys, noise levels, progress bar and lanes."""
+    e = cfg.experiment
+    keys, ids = run_keys(e.seed, e.first_run, e.runs)
+    sigmas = np.asarray(cfg.noise.levels, dtype=float)
+    bar, progress = _progress_bar(f"{label} targets", cfg.progress)
+    t0 = time.time()
+    res = run_batch(ecfg, keys, sigmas, progress=progress if cfg.progress else None,
+                    lanes=cfg.lanes)
+    arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
+    elapsed = time.time() - t0
+    bar.close()
+    return keys, ids, sigmas, arrays, elapsed
+
+
 def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     """One reaching job: all runs x noise levels of one method in one `run_batch` call."""
     from jlearn import reach
@@ -721,15 +737,7 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     import jax
 
     e = cfg.experiment
-    keys, ids = run_keys(e.seed, e.first_run, e.runs)
-    sigmas = np.asarray(cfg.noise.levels, dtype=float)
-    bar, progress = _progress_bar(f"{label} targets", cfg.progress)
-    t0 = time.time()
-    res = reach.run_batch(rcfg, keys, sigmas, progress=progress if cfg.progress else None,
-                          lanes=cfg.lanes)
-    arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
-    elapsed = time.time() - t0
-    bar.close()
+    keys, ids, sigmas, arrays, elapsed = _run_batched(reach.run_batch, cfg, rcfg, label)
     meta = {
         "experiment": "reach", "sweep_name": cfg.sweep_name, "label": label, "tag": job_tag(),
         "method": rcfg.method, "jacobian": rcfg.jacobian, "precision": rcfg.precision,
@@ -779,15 +787,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
             log(f"{label}: redoing the job: {err}")
     import jax
 
-    keys, ids = run_keys(e.seed, e.first_run, e.runs)
-    sigmas = np.asarray(cfg.noise.levels, dtype=float)
-    bar, progress = _progress_bar(f"{label} targets", cfg.progress)
-    t0 = time.time()
-    res = reach_pose.run_batch(pcfg, keys, sigmas, progress=progress if cfg.progress else None,
-                               lanes=cfg.lanes)
-    arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
-    elapsed = time.time() - t0
-    bar.close()
+    keys, ids, sigmas, arrays, elapsed = _run_batched(reach_pose.run_batch, cfg, pcfg, label)
     meta = {
         "experiment": "reach_pose", "sweep_name": cfg.sweep_name, "label": label,
         "tag": job_tag(), "method": pcfg.method, "jacobian": pcfg.jacobian,

@@ -462,9 +462,15 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
             "",
             to_markdown(tabs["learners"]),
         ] + learner_verdicts(tabs["learners"]) + [""]
+    return write_markdown(out_dir, md, figs)
+
+
+def write_markdown(out_dir: str, md: List[str], figs: Sequence[str]) -> List[str]:
+    """report.md in out_dir: the lines md, then a Figures section linking figs; returns
+    out_dir's listing (the files of the report)."""
     if figs:
-        md += ["## Figures", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
-                                    for p in figs] + [""]
+        md = md + ["## Figures", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
+                                        for p in figs] + [""]
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write("\n".join(md))
     return sorted(os.listdir(out_dir))

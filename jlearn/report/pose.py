@@ -30,7 +30,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from jlearn import results, stats
-from jlearn.report import ReportError, find_results, to_markdown, write_atomically, write_csv
+from jlearn.report import (ReportError, find_results, to_markdown, write_atomically, write_csv,
+                           write_markdown)
 
 EXPERIMENT = "reach_pose"
 PER_TARGET = ("moves", "probes", "pos_error", "ang_error", "true_pos_error", "true_ang_error",
@@ -416,12 +417,7 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
                "", "success: fraction of targets reached within max_moves; q6_final_median: "
                "median |joint 6| at the end of a target (rad).", "",
                to_markdown(tabs["singular"]), ""]
-    if figs:
-        md += ["## Figures", ""] + [f"![{os.path.basename(p)}]({os.path.basename(p)})"
-                                    for p in figs] + [""]
-    with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write("\n".join(md))
-    return sorted(os.listdir(out_dir))
+    return write_markdown(out_dir, md, figs)
 
 
 def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 10000,

@@ -706,6 +706,16 @@ def _asdict(obj) -> Any:
     return obj
 
 
+def _save_job(cfg: DictConfig, out_dir: str, path: str, arrays, meta, problems, label: str):
+    """A job's files: fail on the arrays' check problems, else config.yaml and the results
+    file (atomic) in out_dir."""
+    if problems:
+        raise RuntimeError(f"{label}: the run's arrays fail their checks: {'; '.join(problems)}")
+    os.makedirs(out_dir, exist_ok=True)
+    results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
+    results.save(path, arrays, meta)
+
+
 def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
     """A reaching job's runs: (keys, run ids, sigmas, arrays, seconds) of
     run_batch(ecfg, keys, sigmas) with the job's keys, noise levels, progress bar and lanes."""
@@ -754,12 +764,7 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     }
     arrays["keys"] = np.asarray(jax.random.key_data(keys) if jax.dtypes.issubdtype(
         keys.dtype, jax.dtypes.prng_key) else keys)
-    problems = results.check_reach(arrays, expect)
-    if problems:
-        raise RuntimeError(f"{label}: the run's arrays fail their checks: {'; '.join(problems)}")
-    os.makedirs(out_dir, exist_ok=True)
-    results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
-    results.save(path, arrays, meta)
+    _save_job(cfg, out_dir, path, arrays, meta, results.check_reach(arrays, expect), label)
     moves = arrays["moves"]
     log(f"{label}: {moves.shape[1]} runs x {len(sigmas)} noise levels ({rcfg.precision}), "
         f"mean movements per target {moves.mean():.2f}, {elapsed:.1f} s -> {path}")
@@ -801,12 +806,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    problems = pose_report.check(arrays, expect)
-    if problems:
-        raise RuntimeError(f"{label}: the run's arrays fail their checks: {'; '.join(problems)}")
-    os.makedirs(out_dir, exist_ok=True)
-    results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
-    results.save(path, arrays, meta)
+    _save_job(cfg, out_dir, path, arrays, meta, pose_report.check(arrays, expect), label)
     log(f"{label}: {arrays['moves'].shape[1]} runs x {len(sigmas)} noise levels, mean movements "
         f"per target {arrays['moves'].mean():.2f}, {elapsed:.1f} s -> {path}")
     return {"skipped": False, "path": path, "elapsed_s": elapsed}
@@ -849,12 +849,7 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    problems = results.check_drive(arrays, expect)
-    if problems:
-        raise RuntimeError(f"drive: the run's arrays fail their checks: {'; '.join(problems)}")
-    os.makedirs(out_dir, exist_ok=True)
-    results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
-    results.save(path, arrays, meta)
+    _save_job(cfg, out_dir, path, arrays, meta, results.check_drive(arrays, expect), "drive")
     table = drive_report.write(dcfg, arrays, meta, out_dir)
     log(f"drive: {e.seeds} seed(s), {elapsed:.1f} s -> {out_dir}")
     return {"skipped": False, "path": path, "elapsed_s": elapsed, "table": table}

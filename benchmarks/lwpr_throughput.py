@@ -53,7 +53,9 @@ REACH = dict(n_in=2, n_out=3, max_rfs=128, init_D=400.0, init_alpha=50.0, w_gen=
 
 def parse():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--old", default="a1891a9", help="the commit to compare against")
+    p.add_argument("--old", default="a1891a9",
+                   help="the commit to compare against, a folder holding its jlearn/ package, "
+                        "or none (this tree alone)")
     p.add_argument("--parts", default="a,r", help="comma list of a (single), r (reach), b (batches)")
     p.add_argument("--batches", default="", help="comma list of B for part b")
     p.add_argument("--steps", type=int, default=1000, help="updates per model in part b")
@@ -162,7 +164,10 @@ def worker(args, src, part):
 
 
 def old_source(rev):
-    """The jlearn package of commit rev, extracted once under /tmp."""
+    """The jlearn package of commit rev, extracted once under /tmp (or rev itself where it is
+    a folder holding jlearn/, as on a machine without the git history)."""
+    if os.path.isdir(os.path.join(rev, "jlearn")):
+        return os.path.basename(os.path.abspath(rev)), os.path.abspath(rev)
     sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", rev], check=True,
                          capture_output=True, text=True).stdout.strip()
     dst = f"/tmp/jlearn_src_{sha}"
@@ -202,7 +207,10 @@ def main():
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from machine import cpu_model
 
-    sha, old_src = old_source(args.old)
+    trees = []
+    if args.old != "none":
+        sha, old_src = old_source(args.old)
+        trees.append((f"old ({sha})", old_src))
     new_sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"],
                              capture_output=True, text=True).stdout.strip()
     dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "jlearn"],
@@ -211,7 +219,7 @@ def main():
     parts = [p for p in args.parts.split(",") if p]
     best = {}
     for _ in range(args.rounds):
-        for label, src in ((f"old ({sha})", old_src), (new_label, ROOT)):
+        for label, src in trees + [(new_label, ROOT)]:
             for part in parts:
                 for row in run_worker(args, src, part):
                     key = (row["task"], row["part"], row["B"], label)

@@ -69,7 +69,7 @@ def timed_batch(cfg, keys, sigmas, lanes="auto"):
     """(compile_s, run_s, result): AOT-compile run_batch's programs, then drive the chunks."""
     T = cfg.n_targets
     mode = lanes_lib.resolve(lanes, cfg.learns)
-    with rp._precision(cfg):
+    with cfg.precision_scope():
         s = jnp.asarray(sigmas, cfg.dtype)
         t0 = time.perf_counter()
         init = rp._batch_init.lower(cfg, keys, s).compile()

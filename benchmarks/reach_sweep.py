@@ -77,7 +77,7 @@ def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
     run_batch ("auto" resolves as there)."""
     shard = devices is None or len(devices) > 1
     T = cfg.n_targets
-    with reach._precision(cfg):
+    with cfg.precision_scope():
         k, s, R = reach.place(keys, sigmas, shard=shard, devices=devices)
         if devices is not None and len(devices) == 1:
             k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])

@@ -17,17 +17,31 @@ axes, one lane per (noise level, seed), advanced by a one-run step `step(s) -> s
 Either way a lane's numbers are those of one run (`reach.run`), up to the rounding of
 differently compiled programs; over many movements that rounding can tip a decision, so
 the two modes' runs agree in distribution rather than bit for bit.
+
+The mode also picks how an LWPR learner's update executes (`execution`; results do not
+depend on it beyond rounding): a run in its own loop (`loop`, and a single `run`) gathers
+the RFs that take part in a sample, 8 slots a round, since a handful do; lanes in lockstep
+compute every slot, which keeps the lanes' work the same shape.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from jlearn import lwpr
+
 LANES = ("auto", "vmap", "loop")
+
+# LWPR engine execution per mode (module docstring). Looped, the gathered update halved the
+# run time of the learning pose batches and cut the planar sweep's by a third, for a few
+# seconds more compilation (results/bench/reach_sweep_cpu.md, reach_pose_sweep_cpu.md).
+_EXECUTION = {"loop": lwpr.Execution(learn_chunk=8, chunk_buckets=1),
+              "vmap": lwpr.Execution(learn_chunk=0)}
 
 
 def check(lanes) -> str:
@@ -43,6 +57,42 @@ def resolve(lanes: str, learns: bool, n_devices: int = 1) -> str:
     if lanes != "auto":
         return lanes
     return "loop" if learns and n_devices == 1 and jax.default_backend() == "cpu" else "vmap"
+
+
+def execution(mode: str) -> lwpr.Execution:
+    """The LWPR execution of a run advanced in `mode` ("loop" or "vmap")."""
+    if mode not in _EXECUTION:
+        raise ValueError(f"mode={mode!r}: expected 'loop' or 'vmap' (resolve 'auto' first)")
+    return _EXECUTION[mode]
+
+
+def over(f: Callable) -> Callable:
+    """f of one run -> f of (S, R) lanes (vmap over noise levels of vmap over seeds)."""
+    return jax.vmap(jax.vmap(f))
+
+
+def move_then_start(move: Callable, start: Callable, s):
+    """move(s), then start(...) only where some lane finished a target, so that the next
+    target's setup (with the integrated method's ascent) is skipped in the other
+    movements. move(s) -> (s, go, q, x); start(s, go, q, x) -> (phase, q0, lms), which
+    replace the state's fields. For one run, or for lanes (move and start over lanes)."""
+    s, go, q, x = move(s)
+    phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
+                                  lambda: (s.phase, s.q0, s.lms))
+    return s._replace(phase=phase, q0=q0, lms=lms)
+
+
+def advance(parts: Callable[[lwpr.Execution], tuple], mode: str,
+            running: Callable[[Any], jax.Array], k, s):
+    """Up to k movements of every lane of s in `mode` ("loop" or "vmap"), while running
+    holds (a lane's test, such as `s.t < T`, that also applies elementwise to the lanes).
+    parts(execution) -> (move, start): the one-run halves of a movement
+    (`move_then_start`), the learner executing as `execution(mode)`."""
+    move, start = parts(execution(mode))
+    if mode == "loop":
+        return loop(functools.partial(move_then_start, move, start), running, k, s)
+    step = functools.partial(move_then_start, over(move), over(start))
+    return lockstep(step, running, k, s)
 
 
 def loop(step: Callable[[Any], Any], running: Callable[[Any], jax.Array], k, s):

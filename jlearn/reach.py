@@ -117,17 +117,39 @@ def experiment_mlp(n_out: int = 3) -> mlp.MLPConfig:
         norm_in=15.0, norm_out=1.0, radius=0.05)
 
 
-# Exploration packs RFs densely around the targets: tens of them take part
-# in an update, where computing every slot is faster than gathering them
-# (benchmarks/reach_sweep.py).
-LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
-
 # Nested learner configs: field -> (class, the experiment's defaults of n_out).
 _NESTED = {"lwpr": (lwpr.LWPRConfig, experiment_lwpr), "mlp": (mlp.MLPConfig, experiment_mlp)}
 
 
+class ProtocolConfig:
+    """What a reaching protocol's config derives from its fields (cluster_angles,
+    n_per_cluster, method, precision); shared by ReachConfig and reach_pose.PoseConfig."""
+
+    @property
+    def n_clusters(self) -> int:
+        return len(self.cluster_angles)
+
+    @property
+    def n_targets(self) -> int:
+        return self.n_clusters * self.n_per_cluster
+
+    @property
+    def learns(self) -> bool:
+        return self.method != "lm"
+
+    @property
+    def dtype(self):
+        """The run's float dtype (`precision`)."""
+        return jnp.dtype(self.precision)
+
+    def precision_scope(self):
+        """Context of the run's float dtype: JAX's x64 flag set from `precision` for
+        tracing, compiling and running (the flag is part of jit's cache key)."""
+        return jax.enable_x64(self.precision == "float64")
+
+
 @dataclasses.dataclass(frozen=True)
-class ReachConfig:
+class ReachConfig(ProtocolConfig):
     """Static configuration of one reaching run (docs/reach-protocol.md).
 
     Every protocol value is a field with the document's default. Distances
@@ -252,23 +274,6 @@ class ReachConfig:
             lc = dataclasses.replace(lc, n_in=N_IN, n_out=n)
         return lc
 
-    @property
-    def n_clusters(self) -> int:
-        return len(self.cluster_angles)
-
-    @property
-    def n_targets(self) -> int:
-        return self.n_clusters * self.n_per_cluster
-
-    @property
-    def learns(self) -> bool:
-        return self.method != "lm"
-
-    @property
-    def dtype(self):
-        """The run's float dtype (`precision`)."""
-        return jnp.dtype(self.precision)
-
     def arm_model(self):
         """The simulated arm (cached), its model arrays in the run's dtype."""
         return _load_arm(self.arm, self.limits, self.wrap, self.precision)
@@ -277,13 +282,15 @@ class ReachConfig:
         """The LWPR configuration of this experiment."""
         return self.lwpr
 
-    def learner_config(self):
+    def learner_config(self, execution: lwpr.Execution | None = None):
         """The static config of the learner interface (jlearn.learner) that
-        the protocol calls: LWPR with this experiment's cutoff and execution,
+        the protocol calls: LWPR with this experiment's cutoff, executing as
+        `execution` (default: as one run in its own loop, `lanes.execution`),
         or the MLP."""
         if self.learner == "mlp":
             return self.mlp
-        return learner_lib.LWPRLearner(self.lwpr, self.cutoff, LWPR_EXECUTION)
+        return learner_lib.LWPRLearner(self.lwpr, self.cutoff,
+                                       execution or lanes_lib.execution("loop"))
 
 
 class ReachResult(NamedTuple):
@@ -331,12 +338,6 @@ class _State(NamedTuple):
 
 def _float():
     return jnp.result_type(float)
-
-
-def _precision(cfg: ReachConfig):
-    """Context of the run's float dtype: JAX's x64 flag set from cfg.precision
-    for tracing, compiling and running (the flag is part of jit's cache key)."""
-    return jax.enable_x64(cfg.precision == "float64")
 
 
 def make_targets(cfg: ReachConfig, key):
@@ -545,17 +546,12 @@ def _step(cfg: ReachConfig, s: _State) -> _State:
     update and the target setup. The setup of the next target (`_start`, with
     the integrated method's ascent) runs only when a target is done.
     """
-    return _move_then_start(functools.partial(_move, cfg), functools.partial(_start, cfg), s)
+    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop")), s)
 
 
-def _move_then_start(move, start, s):
-    """move(s), then start(...) only if some lane finished a target: the
-    setup (with the integrated method's ascent) is skipped in the other
-    movements. For one run or for batched lanes (move and start vmapped)."""
-    s, go, q, x = move(s)
-    phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
-                                  lambda: (s.phase, s.q0, s.lms))
-    return s._replace(phase=phase, q0=q0, lms=lms)
+def _parts(cfg: ReachConfig, ex: lwpr.Execution):
+    """The two halves of `_step` for one run, the learner executing as ex."""
+    return functools.partial(_move, cfg, ex=ex), functools.partial(_start, cfg)
 
 
 def _start(cfg: ReachConfig, s: _State, go, q, x):
@@ -569,10 +565,11 @@ def _start(cfg: ReachConfig, s: _State, go, q, x):
             jax.tree.map(sel, lms_n, s.lms))
 
 
-def _move(cfg: ReachConfig, s: _State):
+def _move(cfg: ReachConfig, s: _State, ex: lwpr.Execution | None = None):
     """The movement part of `_step`: returns (state, go, q, x) with go true
     where a target is done (or the initial set ends) and the next one needs
-    `_start`; phase, q0 and lms are as if go were false."""
+    `_start`; phase, q0 and lms are as if go were false. ex: how the
+    learner's update executes (`ReachConfig.learner_config`)."""
     a = cfg.arm_model()
     n = _n_joints(a)
     T = cfg.n_targets
@@ -602,7 +599,7 @@ def _move(cfg: ReachConfig, s: _State):
 
     # Every movement trains the model in the learning methods: (x_meas, q_cmd).
     if cfg.learns:
-        lcfg = cfg.learner_config()
+        lcfg = cfg.learner_config(ex)
         model, _ = learner_lib.update(lcfg, s.model, x, q)
         n_upd = s.n_upd + 1
     else:
@@ -725,16 +722,11 @@ def run(cfg: ReachConfig, key, sigma) -> ReachResult:
     """One run of the protocol: per-target arrays in visiting order, in
     cfg.precision (traced, compiled and run under that precision)."""
     _check_sigma(sigma)
-    with _precision(cfg):
+    with cfg.precision_scope():
         return _run_jit(cfg, key, sigma)
 
 
 CHUNK_MOVES = 256  # movements of every lane per compiled chunk of run_batch
-
-
-def _lanes(f):
-    """f of one run -> f of (S, R) lanes (sigmas outer, keys inner)."""
-    return jax.vmap(jax.vmap(f))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -752,18 +744,13 @@ def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap"):
     records nothing more (see _move), so the result does not depend on how the
     loop is cut into chunks."""
     T = cfg.n_targets
-    if lanes == "loop":
-        s = lanes_lib.loop(functools.partial(_step, cfg), lambda st: st.t < T, k, s)
-    else:
-        step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
-                                 _lanes(functools.partial(_start, cfg)))
-        s = lanes_lib.lockstep(step, lambda st: st.t < T, k, s)
+    s = lanes_lib.advance(functools.partial(_parts, cfg), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _batch_result(cfg: ReachConfig, s: _State) -> ReachResult:
-    return _lanes(functools.partial(_result, cfg))(s)
+    return lanes_lib.over(functools.partial(_result, cfg))(s)
 
 
 def place(keys, sigmas, shard="auto", devices=None):
@@ -815,7 +802,7 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk={chunk!r}: must be an integer >= 1 (movements per compiled chunk)")
     T = cfg.n_targets
-    with _precision(cfg):
+    with cfg.precision_scope():
         keys, sigmas, R = place(keys, sigmas, shard, devices)
         if devices is not None and len(devices) == 1:
             keys, sigmas = jax.device_put(keys, devices[0]), jax.device_put(sigmas, devices[0])

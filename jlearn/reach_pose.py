@@ -88,10 +88,6 @@ def experiment_lwpr(n_out: int = 7) -> lwpr.LWPRConfig:
         diag_only=True, meta=False, norm_in=2.0, norm_out=1.0, update_D=True)
 
 
-# Exploration packs RFs densely around the targets: compute every slot (as reach does).
-LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
-
-
 @functools.lru_cache(maxsize=None)
 def _load_arm(name: str, limits, wrap: str, precision: str, change: str = "none",
               value: float = 0.0):
@@ -106,7 +102,7 @@ def _load_arm(name: str, limits, wrap: str, precision: str, change: str = "none"
 
 
 @dataclasses.dataclass(frozen=True)
-class PoseConfig:
+class PoseConfig(reach.ProtocolConfig):
     """Static configuration of one pose-reaching run (module docstring; the planar
     protocol's fields keep their meaning and default). Lengths in m, joint angles in rad,
     cluster_angles in degrees."""
@@ -221,22 +217,6 @@ class PoseConfig:
             lc = dataclasses.replace(lc, n_in=N_IN, n_out=n)
         object.__setattr__(self, "lwpr", lc)
 
-    @property
-    def n_clusters(self) -> int:
-        return len(self.cluster_angles)
-
-    @property
-    def n_targets(self) -> int:
-        return self.n_clusters * self.n_per_cluster
-
-    @property
-    def learns(self) -> bool:
-        return self.method != "lm"
-
-    @property
-    def dtype(self):
-        return jnp.dtype(self.precision)
-
     def arm_model(self) -> arm_lib.Arm:
         """The nominal arm (cached)."""
         return _load_arm(self.arm, self.limits, self.wrap, self.precision)
@@ -248,9 +228,11 @@ class PoseConfig:
         return _load_arm(self.arm, self.limits, self.wrap, self.precision, self.change,
                          float(self.change_value))
 
-    def learner_config(self) -> learner.LWPRLearner:
-        """The learner of this experiment (jlearn.learner interface)."""
-        return learner.LWPRLearner(self.lwpr, cutoff=self.cutoff, execution=LWPR_EXECUTION)
+    def learner_config(self, execution: lwpr.Execution | None = None) -> learner.LWPRLearner:
+        """The learner of this experiment (jlearn.learner interface), executing as
+        `execution` (default: as one run in its own loop, `lanes.execution`)."""
+        return learner.LWPRLearner(self.lwpr, cutoff=self.cutoff,
+                                   execution=execution or lanes_lib.execution("loop"))
 
 
 class PoseResult(NamedTuple):
@@ -309,10 +291,6 @@ class _State(NamedTuple):
     out_rfs: jax.Array
     out_q: jax.Array
     out_overflow: jax.Array
-
-
-def _precision(cfg: PoseConfig):
-    return jax.enable_x64(cfg.precision == "float64")
 
 
 def _ranges(a: arm_lib.Arm, dt):
@@ -445,10 +423,11 @@ def _init(cfg: PoseConfig, key, sigma) -> _State:
         out_q=jnp.zeros((T, n), dt), out_overflow=jnp.asarray(0, jnp.int32))
 
 
-def _move(cfg: PoseConfig, s: _State):
+def _move(cfg: PoseConfig, s: _State, ex: lwpr.Execution | None = None):
     """One arm movement: command, measure, train, LM bookkeeping. Returns (state, go, q,
     x) with go where a target is done (or the initial set ends) and the next one needs
-    `_start`; phase, q0 and lms are as if go were false."""
+    `_start`; phase, q0 and lms are as if go were false. ex: how the learner's update
+    executes (`PoseConfig.learner_config`)."""
     a = cfg.arm_model()
     n = a.n_joints
     T = cfg.n_targets
@@ -477,7 +456,7 @@ def _move(cfg: PoseConfig, s: _State):
     dp, ang = _errors(cfg, x, x_d)
     ok = _within(cfg, dp, ang)
 
-    lc = cfg.learner_config()
+    lc = cfg.learner_config(ex)
     if cfg.learns:
         model, _ = learner.update(lc, s.model, x, q)
         n_upd = s.n_upd + 1
@@ -586,17 +565,13 @@ def _start(cfg: PoseConfig, s: _State, go, q, x):
     return sel(ph, s.phase).astype(jnp.int32), sel(q0, s.q0), jax.tree.map(sel, lms, s.lms)
 
 
-def _move_then_start(move, start, s):
-    """move(s), then start(...) only if some lane finished a target (the setup, with the
-    integrated method's ascent, is skipped in the other movements)."""
-    s, go, q, x = move(s)
-    phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
-                                  lambda: (s.phase, s.q0, s.lms))
-    return s._replace(phase=phase, q0=q0, lms=lms)
+def _parts(cfg: PoseConfig, ex: lwpr.Execution):
+    """The two halves of `_step` for one run, the learner executing as ex."""
+    return functools.partial(_move, cfg, ex=ex), functools.partial(_start, cfg)
 
 
 def _step(cfg: PoseConfig, s: _State) -> _State:
-    return _move_then_start(functools.partial(_move, cfg), functools.partial(_start, cfg), s)
+    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop")), s)
 
 
 def oracle(cfg: PoseConfig, targets, q_start, ref_R):
@@ -667,15 +642,11 @@ def run(cfg: PoseConfig, key, sigma) -> PoseResult:
     """One run of the pose protocol: per-target arrays in visiting order, in cfg.precision."""
     _check_cfg(cfg)
     _check_sigma(sigma)
-    with _precision(cfg):
+    with cfg.precision_scope():
         return _run_jit(cfg, key, sigma)
 
 
 CHUNK_MOVES = 256
-
-
-def _lanes(f):
-    return jax.vmap(jax.vmap(f))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -691,12 +662,7 @@ def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap"):
     jlearn.lanes). A finished lane records nothing more, so the result does not depend
     on how the loop is cut into chunks."""
     T = cfg.n_targets
-    if lanes == "loop":
-        s = lanes_lib.loop(functools.partial(_step, cfg), lambda st: st.t < T, k, s)
-    else:
-        step = functools.partial(_move_then_start, _lanes(functools.partial(_move, cfg)),
-                                 _lanes(functools.partial(_start, cfg)))
-        s = lanes_lib.lockstep(step, lambda st: st.t < T, k, s)
+    s = lanes_lib.advance(functools.partial(_parts, cfg), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
@@ -704,7 +670,7 @@ def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap"):
 def _batch_result(cfg: PoseConfig, s: _State, keys) -> PoseResult:
     S = s.t.shape[0]
     kk = jnp.broadcast_to(keys[None], (S,) + keys.shape)
-    return _lanes(functools.partial(_result, cfg))(s, kk)
+    return lanes_lib.over(functools.partial(_result, cfg))(s, kk)
 
 
 def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
@@ -723,7 +689,7 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk={chunk!r}: must be an integer >= 1 (movements per compiled chunk)")
     T = cfg.n_targets
-    with _precision(cfg):
+    with cfg.precision_scope():
         sigmas = jnp.asarray(sigmas, cfg.dtype).reshape(-1)
         keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
         mode = lanes_lib.resolve(lanes, cfg.learns)

@@ -1,13 +1,13 @@
 """jlearn.lanes: lockstep and per-lane loops against a plain Python loop per lane."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import lanes
-
-
+from jlearn import lanes, lwpr
 
 def _step(s):
     """One step of a toy run: count up to its own stop; x accumulates a lane-dependent sum.
@@ -60,3 +60,47 @@ def test_resolve():
     assert lanes.resolve("auto", True, n_devices=2) == "vmap"  # sharded lanes stay vmapped
     with pytest.raises(ValueError, match="lanes='fast'"):
         lanes.resolve("fast", True)
+
+
+class _Run(NamedTuple):
+    """A toy run for `lanes.advance`: n movements of its own stop; every third is a
+    target's end, whose start counts up `phase` (q0, lms: carried as they are)."""
+
+    n: jax.Array
+    stop: jax.Array
+    phase: jax.Array
+    q0: jax.Array
+    lms: jax.Array
+
+
+def _parts(seen, ex):
+    seen.append(ex)
+
+    def move(s):
+        go = (s.n < s.stop) & ((s.n + 1) % 3 == 0)
+        return s._replace(n=jnp.where(s.n < s.stop, s.n + 1, s.n)), go, s.q0, s.q0
+
+    def start(s, go, q, x):
+        return jnp.where(go, s.phase + 1, s.phase), s.q0, s.lms
+
+    return move, start
+
+
+@pytest.mark.parametrize("mode", ["loop", "vmap"])
+def test_advance_runs_each_lane_and_starts_only_where_a_target_ended(mode):
+    stop = jnp.asarray([[3, 0, 7], [1, 5, 9]], jnp.int32)
+    z = jnp.zeros_like(stop)
+    s = _Run(z, stop, z, jnp.zeros(stop.shape, jnp.float32), z)
+    seen = []
+    out = jax.jit(lambda s: lanes.advance(lambda ex: _parts(seen, ex), mode,
+                                          lambda r: r.n < r.stop, 100, s))(s)
+    np.testing.assert_array_equal(out.n, stop)  # each lane moved to its own stop
+    np.testing.assert_array_equal(out.phase, stop // 3)  # one start per third movement
+    assert seen == [lanes.execution(mode)]
+
+
+def test_execution_per_mode():
+    assert lanes.execution("loop") == lwpr.Execution(learn_chunk=8, chunk_buckets=1)
+    assert lanes.execution("vmap") == lwpr.Execution(learn_chunk=0)
+    with pytest.raises(ValueError, match="mode='auto'"):
+        lanes.execution("auto")

@@ -398,10 +398,15 @@ def test_lwpr_through_the_learner_interface_keeps_its_numbers(learnt):
     want = np.load(GOLDEN)
     for name in reach.ReachResult._fields:
         got, ref = np.asarray(getattr(r, name)), want[f"{cfg.method}/{name}"]
-        if got.dtype.kind == "f":  # another CPU's XLA code may round the last bits otherwise
+        if got.dtype.kind != "f":  # every movement count, reach flag, update and RF count
+            np.testing.assert_array_equal(got, ref, err_msg=name)
+        elif cfg.method == "naive":
             np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12, err_msg=name)
         else:
-            np.testing.assert_array_equal(got, ref, err_msg=name)
+            # Another CPU's vector code rounds the integrated method's ascent otherwise,
+            # which lands on other points of the same level set: on one AMD EPYC the final
+            # errors differed by up to 3.3e-3 dm, every count above unchanged.
+            np.testing.assert_allclose(got, ref, rtol=0, atol=5e-3, err_msg=name)
 
 
 def test_learning_methods_need_fewer_moves_on_late_visits(learnt):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import reach_reference as ref
-from jlearn import learner, mlp, reach, results
+from jlearn import lanes, learner, mlp, reach, results
 
 KEYS = jax.random.split(jax.random.PRNGKey(42), 2)
 SIGMAS = (0.03,)
@@ -38,7 +38,7 @@ def test_config_nests_the_experiments_mlp():
     assert cfg.learner_config() is cfg.mlp
     lw = reach.ReachConfig().learner_config()
     assert isinstance(lw, learner.LWPRLearner) and lw.config == reach.ReachConfig().lwpr
-    assert lw.cutoff == reach.ReachConfig().cutoff and lw.execution == reach.LWPR_EXECUTION
+    assert lw.cutoff == reach.ReachConfig().cutoff and lw.execution == lanes.execution("loop")
     assert hash(cfg) != hash(reach.ReachConfig(**{**SMALL, "mlp": dict(window=2 * WINDOW)}))
 
 

@@ -136,7 +136,6 @@ hydra:
     task:
     - out=results/reach/paper
     - progress=false
-    - report.enabled=false
   job:
     name: app
     chdir: null
@@ -288,7 +287,7 @@ noise:
   - medium
   - high
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true

@@ -1,4 +1,3 @@
 - method=integrated
 - out=results/reach/paper
 - progress=False
-- report.enabled=False

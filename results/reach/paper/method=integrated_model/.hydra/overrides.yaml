@@ -1,4 +1,3 @@
 - method=integrated_model
 - out=results/reach/paper
 - progress=False
-- report.enabled=False

@@ -1,4 +1,3 @@
 - method=integrated_once
 - out=results/reach/paper
 - progress=False
-- report.enabled=False

@@ -137,7 +137,6 @@ hydra:
     - method=lm
     - out=results/reach/paper
     - progress=False
-    - report.enabled=False
   job:
     name: app
     chdir: null

@@ -1,4 +1,3 @@
 - method=lm
 - out=results/reach/paper
 - progress=False
-- report.enabled=False

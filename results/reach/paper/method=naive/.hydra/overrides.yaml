@@ -1,4 +1,3 @@
 - method=naive
 - out=results/reach/paper
 - progress=False
-- report.enabled=False

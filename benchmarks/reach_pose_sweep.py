@@ -69,11 +69,12 @@ def timed_batch(cfg, keys, sigmas, lanes="auto"):
     """(compile_s, run_s, result): AOT-compile run_batch's programs, then drive the chunks."""
     T = cfg.n_targets
     mode = lanes_lib.resolve(lanes, cfg.learns)
+    cfg, variant = cfg.program(mode)  # the shared program of a looped variant
     with cfg.precision_scope():
         s = jnp.asarray(sigmas, cfg.dtype)
         t0 = time.perf_counter()
-        init = rp._batch_init.lower(cfg, keys, s).compile()
-        st = init(keys, s)
+        init = rp._batch_init.lower(cfg, keys, s, variant).compile()
+        st = init(keys, s, variant)
         chunk = jnp.asarray(rp.CHUNK_MOVES, jnp.int32)
         advance = rp._advance.lower(cfg, chunk, st, mode).compile()
         result = rp._batch_result.lower(cfg, st, keys).compile()

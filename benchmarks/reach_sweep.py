@@ -83,9 +83,10 @@ def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
             k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])
         n_dev = len(k.sharding.device_set) if hasattr(k, "sharding") else 1
         mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
+        cfg, variant = cfg.program(mode)  # the shared program of a looped variant
         t0, p0 = time.perf_counter(), time.process_time()
-        init = reach._batch_init.lower(cfg, k, s).compile()
-        st = init(k, s)
+        init = reach._batch_init.lower(cfg, k, s, variant).compile()
+        st = init(k, s, variant)
         chunk = jnp.asarray(reach.CHUNK_MOVES, jnp.int32)
         advance = reach._advance.lower(cfg, chunk, st, mode).compile()
         result = reach._batch_result.lower(cfg, st).compile()

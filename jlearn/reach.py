@@ -12,7 +12,9 @@ spreads the run axis over all local devices when there are several. A run
 computes in `ReachConfig.precision` (float64 by default) whatever the
 caller's x64 flag. The learnt model is reached through the learner
 interface only (jlearn.learner, docs/learners.md): `ReachConfig.learner`
-picks LWPR (the chapter's) or an online MLP.
+picks LWPR (the chapter's) or an online MLP. Runs in their own loops (`run`,
+lanes="loop") of the variants in `SHARED` go through one compiled program
+whose variant is a traced index, so a sweep over them compiles it once.
 """
 
 from __future__ import annotations
@@ -39,6 +41,11 @@ METHODS = ("lm", "naive", "integrated")
 LEARNERS = ("lwpr", "mlp")
 JACOBIANS = ("hybrid", "hybrid_once", "model", "broyden", "true")
 DAMPINGS = ("diag", "levenberg")
+# The learning variants that share one compiled program where runs advance in their own
+# loops (`run`, lanes="loop"): the variant is then a traced index (the state's `variant`)
+# and each movement takes its branch, so the default sweep compiles the four of them once.
+# Configs that differ only in method and jacobian then make the same program.
+SHARED = ("naive", "hybrid", "hybrid_once", "model")
 
 # Phases of the per-target state machine (n = number of joints):
 # PRE (-1): a movement of the initial training set (not counted); INIT (0):
@@ -146,6 +153,30 @@ class ProtocolConfig:
         """Context of the run's float dtype: JAX's x64 flag set from `precision` for
         tracing, compiling and running (the flag is part of jit's cache key)."""
         return jax.enable_x64(self.precision == "float64")
+
+    @property
+    def variant(self) -> str:
+        """"lm", "naive" or the integrated method's jacobian kind."""
+        return self.jacobian if self.method == "integrated" else self.method
+
+    def variant_index(self) -> int:
+        """The variant's index in SHARED, -1 for one that compiles a program of its own."""
+        return SHARED.index(self.variant) if self.variant in SHARED else -1
+
+    def shared_config(self):
+        """The config the shared program is compiled for: this one with method and
+        jacobian set to one value for every variant in SHARED (itself for the others)."""
+        if self.variant_index() < 0:
+            return self
+        return dataclasses.replace(self, method="integrated", jacobian=SHARED[1])
+
+    def program(self, mode: str):
+        """(config, variant) that the programs of a run advancing in `mode` are compiled
+        and called with: the shared config and the traced variant index for a SHARED
+        variant in its own loop ("loop"), else this config and None (its own program)."""
+        if mode == "loop" and self.variant_index() >= 0:
+            return self.shared_config(), jnp.asarray(self.variant_index(), jnp.int32)
+        return self, None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -320,6 +351,7 @@ class _State(NamedTuple):
     J: jax.Array  # current estimate of dx/dq (2, n)
     probes: jax.Array  # measured positions of the probes (n, 2)
     fd_done: jax.Array  # hybrid: the target had a rejected trial (hybrid_once: its FD estimate made)
+    variant: jax.Array  # index in SHARED (-1: none), read by the shared program only
     moves_t: jax.Array  # movements on the current target
     m: jax.Array  # counted movements of the run (indexes the noise)
     n_upd: jax.Array
@@ -474,7 +506,82 @@ def _model_J(lcfg, model, x):
     return _pinv_tall(G)
 
 
-def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
+class Movement(NamedTuple):
+    """What a movement's LM bookkeeping says, for `jacobian_rules`."""
+
+    is_init: jax.Array  # the movement went to the target's initial guess
+    is_trial: jax.Array  # an LM trial
+    accepted: jax.Array  # an accepted trial
+    rejected: jax.Array  # a rejected trial
+    last_probe: jax.Array  # the last forward-difference probe (its estimate complete)
+    J_probe: jax.Array  # the FD estimate once its probes are in, else the current J
+    after_probe: jax.Array  # the next phase of a probe (next probe or a trial), else a trial
+    trial: jax.Array  # the TRIAL phase
+    lms: lm.LMState  # LM after this movement
+
+
+def jacobian_rules(cfg: ProtocolConfig, s, mv: Movement, true_J, model_J, broyden) -> dict:
+    """{variant: rule() -> (J, phase, fd_done, lms)}: which Jacobian LM uses next and the
+    next phase after a movement (reach-protocol.md, "Jacobians"); shared by the planar
+    and the pose protocols. s: the run's state (its J, fd_done, lms before the movement);
+    true_J() the arm's Jacobian here; model_J() -> (J, has_J), the model's Jacobian and
+    whether it has one here (some trustworthy RF of every output above the cutoff);
+    broyden(J) the rank-1 update of J by this trial."""
+    probe1 = jnp.asarray(1, jnp.int32)
+    new_point = mv.is_init | mv.accepted
+
+    def fd_only():  # lm, naive
+        return mv.J_probe, jnp.where(new_point, probe1, mv.after_probe), s.fd_done, mv.lms
+
+    def true():
+        return jnp.where(new_point, true_J(), s.J), mv.trial, s.fd_done, mv.lms
+
+    def with_model(jk):
+        """The model's Jacobian where it has one; elsewhere an FD estimate instead."""
+
+        def rule():
+            J_new, has_J = model_J()
+            if jk == "model":
+                want = new_point  # a new Jacobian at the new accepted configuration
+            elif jk == "broyden":
+                want = mv.is_init  # seed; trials update it (rank 1)
+            elif jk == "hybrid":  # model until the first rejection, then lm's rule
+                want = new_point & ~s.fd_done
+            else:  # hybrid_once: model until the first rejection, then one FD estimate kept
+                want = mv.is_init | (mv.accepted & ~s.fd_done)
+            J = jnp.where(want & has_J, J_new, mv.J_probe)
+            if jk == "broyden":
+                J = jnp.where(mv.is_trial, broyden(s.J), J)
+            phase = jnp.where(want & ~has_J, probe1, mv.after_probe).astype(jnp.int32)
+            fd_done, lms = s.fd_done, mv.lms
+            if jk in ("hybrid", "hybrid_once"):
+                switch = mv.rejected & ~s.fd_done
+                fresh = mv.accepted & s.fd_done if jk == "hybrid" else jnp.asarray(False)
+                phase = jnp.where(switch | fresh, probe1, phase)
+                fd_done = s.fd_done | switch
+                if cfg.fd_lam_reset:
+                    lam0 = jnp.asarray(cfg.lam0, lms.lam.dtype)
+                    lms = lms._replace(lam=jnp.where(mv.last_probe, lam0, lms.lam))
+            return J, phase, fd_done, lms
+
+        return rule
+
+    return {"lm": fd_only, "naive": fd_only, "true": true,
+            **{jk: with_model(jk) for jk in ("hybrid", "hybrid_once", "model", "broyden")}}
+
+
+def branch(v, table: dict, *args):
+    """table[name](*args) for the variant v: a name (one variant compiled) or a traced
+    index in SHARED (lax.switch over the table's branches, each SHARED name mapped to
+    one of them)."""
+    if isinstance(v, str):
+        return table[v](*args)
+    names = list(dict.fromkeys(table[n] for n in SHARED))
+    idx = jnp.asarray([names.index(table[n]) for n in SHARED], jnp.int32)[v]
+    return jax.lax.switch(idx, names, *args)
+
+
+def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d, v=None):
     """Start a target from wherever the arm is: (phase, q0, LM state).
 
     lm, and naive where the model does not predict at x_d: LM from the current
@@ -484,26 +591,34 @@ def _setup(cfg: ReachConfig, a, model, q_arm, x_arm, x_d):
     > w_cut; LWPR: some trustworthy RF of every output has w > w_cut): q0 =
     model(x_d). integrated: q0 = model(x_t) with x_t from the ascent (eq. 6-7).
     """
+    v = cfg.variant if v is None else v
     lms = lm.init(q_arm, x_d - x_arm, cfg.lam0)
     here = jnp.sqrt(jnp.sum((x_d - x_arm) ** 2)) <= cfg.tol
     probe0 = jnp.where(here, _INIT, 1).astype(jnp.int32)
-    if cfg.method == "lm":
+    if v == "lm":
         return probe0, q_arm, lms
     lcfg = cfg.learner_config()
-    if cfg.method == "naive":
+
+    def naive():
         w = jnp.exp(_min_max_logw(lcfg, model, x_d))
         predicts = w > cfg.w_cut
         q_pred = arm_lib.wrap(a, learner_lib.predict(lcfg, model, x_d)[0])
         phase = jnp.where(predicts, _INIT, probe0).astype(jnp.int32)
         return phase, jnp.where(predicts, q_pred, q_arm), lms
-    x_t = ascend(cfg, model, x_d)
-    q0 = arm_lib.wrap(a, learner_lib.predict(lcfg, model, x_t)[0])
-    return jnp.asarray(_INIT, jnp.int32), q0, lms
+
+    def integrated():
+        x_t = ascend(cfg, model, x_d)
+        q0 = arm_lib.wrap(a, learner_lib.predict(lcfg, model, x_t)[0])
+        return jnp.asarray(_INIT, jnp.int32), q0, lms
+
+    table = {n: integrated for n in JACOBIANS} | {"naive": naive}
+    return branch(v, table)
 
 
-def _init(cfg: ReachConfig, key, sigma) -> _State:
+def _init(cfg: ReachConfig, key, sigma, variant=None) -> _State:
     """Draws of one run: initial training set (its movements are the first,
-    uncounted iterations of the loop, protocol step 1) and targets."""
+    uncounted iterations of the loop, protocol step 1) and targets. variant: the
+    traced index in SHARED that the shared program reads (None: cfg's own)."""
     a = cfg.arm_model()
     n = _n_joints(a)
     dt = cfg.dtype
@@ -522,14 +637,15 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
     if cfg.n_init == 0:  # no initial set: start at the box centre, measured once
         q_arm = arm_lib.wrap(a, jnp.asarray(cfg.init_center, dt))
         x_arm = arm_lib.measure(a, q_arm, jax.random.fold_in(k_pre, 0), sigma)
-        phase, q0, lms = _setup(cfg, a, model, q_arm, x_arm, targets[0])
+        phase, q0, lms = _setup(cfg, a, model, q_arm, x_arm, targets[0], variant)
     T = cfg.n_targets
+    variant = jnp.asarray(cfg.variant_index() if variant is None else variant, jnp.int32)
     return _State(
         t=jnp.asarray(0, jnp.int32), phase=phase, pre=jnp.asarray(0, jnp.int32),
         q_init=q_init if cfg.n_init > 0 else jnp.zeros((1, n), dt), k_pre=k_pre,
         q0=q0, lms=lms,
         J=jnp.zeros((2, n), dt), probes=jnp.zeros((n, 2), dt),
-        fd_done=jnp.asarray(False), moves_t=jnp.asarray(0, jnp.int32),
+        fd_done=jnp.asarray(False), variant=variant, moves_t=jnp.asarray(0, jnp.int32),
         m=jnp.asarray(0, jnp.int32), n_upd=jnp.asarray(0, jnp.int32), model=model, sigma=sigma,
         k_noise=k_noise, targets=targets,
         out_moves=jnp.zeros((T,), jnp.int32), out_error=jnp.zeros((T,), dt),
@@ -538,38 +654,42 @@ def _init(cfg: ReachConfig, key, sigma) -> _State:
         out_overflow=jnp.asarray(0, jnp.int32))
 
 
-def _step(cfg: ReachConfig, s: _State) -> _State:
+def _step(cfg: ReachConfig, s: _State, shared: bool = False) -> _State:
     """One arm movement: command, measure, train, LM bookkeeping, maybe next target.
 
     The initial training set goes through the same step (phase PRE: no LM,
     not counted), so the program holds one copy of the kinematics, the model
     update and the target setup. The setup of the next target (`_start`, with
-    the integrated method's ascent) runs only when a target is done.
+    the integrated method's ascent) runs only when a target is done. shared:
+    the variant is the state's (`SHARED`), not cfg's.
     """
-    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop")), s)
+    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop"), shared), s)
 
 
-def _parts(cfg: ReachConfig, ex: lwpr.Execution):
+def _parts(cfg: ReachConfig, ex: lwpr.Execution, shared: bool = False):
     """The two halves of `_step` for one run, the learner executing as ex."""
-    return functools.partial(_move, cfg, ex=ex), functools.partial(_start, cfg)
+    return (functools.partial(_move, cfg, ex=ex, shared=shared),
+            functools.partial(_start, cfg, shared=shared))
 
 
-def _start(cfg: ReachConfig, s: _State, go, q, x):
+def _start(cfg: ReachConfig, s: _State, go, q, x, shared: bool = False):
     """(phase, q0, lms) after a movement: the next target's setup from the
     commanded q and measured x where go, else as they are."""
     a = cfg.arm_model()
     T = cfg.n_targets
-    ph_n, q0_n, lms_n = _setup(cfg, a, s.model, q, x, s.targets[jnp.minimum(s.t, T - 1)])
+    ph_n, q0_n, lms_n = _setup(cfg, a, s.model, q, x, s.targets[jnp.minimum(s.t, T - 1)],
+                               s.variant if shared else None)
     sel = lambda new, old: jnp.where(go, new, old)  # noqa: E731
     return (sel(ph_n, s.phase).astype(jnp.int32), sel(q0_n, s.q0),
             jax.tree.map(sel, lms_n, s.lms))
 
 
-def _move(cfg: ReachConfig, s: _State, ex: lwpr.Execution | None = None):
+def _move(cfg: ReachConfig, s: _State, ex: lwpr.Execution | None = None, shared: bool = False):
     """The movement part of `_step`: returns (state, go, q, x) with go true
     where a target is done (or the initial set ends) and the next one needs
     `_start`; phase, q0 and lms are as if go were false. ex: how the
-    learner's update executes (`ReachConfig.learner_config`)."""
+    learner's update executes (`ReachConfig.learner_config`); shared: the
+    variant is the state's."""
     a = cfg.arm_model()
     n = _n_joints(a)
     T = cfg.n_targets
@@ -603,7 +723,7 @@ def _move(cfg: ReachConfig, s: _State, ex: lwpr.Execution | None = None):
         model, _ = learner_lib.update(lcfg, s.model, x, q)
         n_upd = s.n_upd + 1
     else:
-        model, n_upd = s.model, s.n_upd
+        lcfg, model, n_upd = None, s.model, s.n_upd
 
     # LM bookkeeping: INIT starts LM at q0, a TRIAL is accepted or rejected.
     x_acc = x_d - s.lms.r  # measurement at the last accepted configuration
@@ -618,45 +738,16 @@ def _move(cfg: ReachConfig, s: _State, ex: lwpr.Execution | None = None):
     # Jacobian estimate and next phase.
     trial = jnp.asarray(n + 1, jnp.int32)
     nxt_probe = jnp.where(last_probe, trial, s.phase + 1).astype(jnp.int32)
-    fd_done = s.fd_done
     J_fd = lm.fd_jacobian(x_acc, probes, cfg.fd_h)
     J_probe = jnp.where(last_probe, J_fd, s.J)  # the FD estimate once its probes are in
-    probe1 = jnp.asarray(1, jnp.int32)
     after_probe = jnp.where(is_probe, nxt_probe, trial)  # a probe's successor; else a trial
-    if cfg.method in ("lm", "naive"):
-        J = J_probe
-        phase = jnp.where(is_init | accepted, probe1, after_probe)
-    elif cfg.jacobian == "true":
-        J = jnp.where(is_init | accepted, arm_lib.jacobian(a, q), s.J)
-        phase = trial
-    else:
-        # The model's Jacobian where it has one at x (some trustworthy RF of
-        # every output above the cutoff); elsewhere an FD estimate instead.
-        J_new = _model_J(lcfg, model, x)
-        has_J = _has_jacobian(lcfg, cfg.cutoff, model, x)
-        jk = cfg.jacobian
-        if jk == "model":
-            want = is_init | accepted  # a new Jacobian at the new accepted configuration
-        elif jk == "broyden":
-            want = is_init  # seed; trials update it (rank 1)
-        elif jk == "hybrid":  # model until the first rejection, then lm's rule
-            want = (is_init | accepted) & ~s.fd_done
-        else:  # hybrid_once: model until the first rejection, then one FD estimate kept
-            want = is_init | (accepted & ~s.fd_done)
-        use_model = want & has_J
-        fallback = want & ~has_J
-        J = jnp.where(use_model, J_new, J_probe)
-        if jk == "broyden":
-            J_b = lm.broyden(s.J, _wrap_diff(a, q - s.lms.q), x - x_acc)
-            J = jnp.where(is_trial, J_b, J)
-        phase = jnp.where(fallback, probe1, after_probe)
-        if jk in ("hybrid", "hybrid_once"):
-            switch = rejected & ~s.fd_done
-            fresh = accepted & s.fd_done if jk == "hybrid" else jnp.asarray(False)
-            phase = jnp.where(switch | fresh, probe1, phase)
-            fd_done = s.fd_done | switch
-            if cfg.fd_lam_reset:
-                lms = lms._replace(lam=jnp.where(last_probe, jnp.asarray(cfg.lam0, lms.lam.dtype), lms.lam))
+    mv = Movement(is_init, is_trial, accepted, rejected, last_probe, J_probe, after_probe,
+                  trial, lms)
+    J, phase, fd_done, lms = branch(
+        s.variant if shared else cfg.variant,
+        jacobian_rules(cfg, s, mv, lambda: arm_lib.jacobian(a, q),
+                       lambda: (_model_J(lcfg, model, x), _has_jacobian(lcfg, cfg.cutoff, model, x)),
+                       lambda J: lm.broyden(J, _wrap_diff(a, q - s.lms.q), x - x_acc)))
     phase = jnp.asarray(phase, jnp.int32)
 
     # Target bookkeeping. A finished run (t == T) records nothing more, so
@@ -712,9 +803,10 @@ def _check_sigma(sigma):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _run_jit(cfg: ReachConfig, key, sigma) -> ReachResult:
-    s = _init(cfg, key, sigma)
-    s = jax.lax.while_loop(lambda s: s.t < cfg.n_targets, functools.partial(_step, cfg), s)
+def _run_jit(cfg: ReachConfig, key, sigma, variant=None) -> ReachResult:
+    s = _init(cfg, key, sigma, variant)
+    step = functools.partial(_step, cfg, shared=variant is not None)
+    s = jax.lax.while_loop(lambda s: s.t < cfg.n_targets, step, s)
     return _result(cfg, s)
 
 
@@ -723,16 +815,18 @@ def run(cfg: ReachConfig, key, sigma) -> ReachResult:
     cfg.precision (traced, compiled and run under that precision)."""
     _check_sigma(sigma)
     with cfg.precision_scope():
-        return _run_jit(cfg, key, sigma)
+        pcfg, variant = cfg.program("loop")
+        return _run_jit(pcfg, key, sigma, variant)
 
 
 CHUNK_MOVES = 256  # movements of every lane per compiled chunk of run_batch
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _batch_init(cfg: ReachConfig, keys, sigmas) -> _State:
-    """(S, R) lanes' initial states: vmap over sigmas of vmap over keys."""
-    init = functools.partial(_init, cfg)
+def _batch_init(cfg: ReachConfig, keys, sigmas, variant=None) -> _State:
+    """(S, R) lanes' initial states: vmap over sigmas of vmap over keys (variant: as
+    in `_init`, the same for every lane)."""
+    init = functools.partial(_init, cfg, variant=variant)
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
@@ -742,9 +836,11 @@ def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap"):
     (state, targets done by the slowest lane); k is traced. lanes: "vmap"
     (lockstep) or "loop" (each lane its own loop; jlearn.lanes). A finished lane
     records nothing more (see _move), so the result does not depend on how the
-    loop is cut into chunks."""
+    loop is cut into chunks. Looped, a SHARED variant reads its variant from the
+    state (`_program`)."""
     T = cfg.n_targets
-    s = lanes_lib.advance(functools.partial(_parts, cfg), lanes, lambda st: st.t < T, k, s)
+    shared = lanes == "loop" and cfg.variant_index() >= 0
+    s = lanes_lib.advance(lambda ex: _parts(cfg, ex, shared), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
@@ -808,7 +904,8 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
             keys, sigmas = jax.device_put(keys, devices[0]), jax.device_put(sigmas, devices[0])
         n_dev = len(keys.sharding.device_set) if hasattr(keys, "sharding") else 1
         mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
-        s = _batch_init(cfg, keys, sigmas)
+        cfg, variant = cfg.program(mode)
+        s = _batch_init(cfg, keys, sigmas, variant)
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:

@@ -271,6 +271,7 @@ class _State(NamedTuple):
     J: jax.Array  # (6, n) estimate of dx/dq
     probes: jax.Array  # (n, 6) measured poses of the probes
     fd_done: jax.Array
+    variant: jax.Array  # index in reach.SHARED (-1: none), read by the shared program only
     moves_t: jax.Array
     probes_t: jax.Array
     m: jax.Array
@@ -372,30 +373,38 @@ def model_jacobian(cfg: PoseConfig, model, x):
     return jnp.linalg.pinv(G), has
 
 
-def _setup(cfg: PoseConfig, model, q_arm, x_arm, x_d):
+def _setup(cfg: PoseConfig, model, q_arm, x_arm, x_d, v=None):
     """Start a target from wherever the arm is: (phase, q0, LM state); the planar
     protocol's rule (lm and naive without a prediction: LM from here; naive: q0 =
-    model(x_d) where readiness > w_cut; integrated: q0 = model(ascend(x_d)))."""
+    model(x_d) where readiness > w_cut; integrated: q0 = model(ascend(x_d))). v: the
+    variant, cfg's (None) or a traced index in reach.SHARED."""
+    v = cfg.variant if v is None else v
     a = cfg.arm_model()
     lms = lm.init(q_arm, x_d - x_arm, cfg.lam0)
     here = _within(cfg, *_errors(cfg, x_arm, x_d))
     probe0 = jnp.where(here, _INIT, 1).astype(jnp.int32)
-    if cfg.method == "lm":
+    if v == "lm":
         return probe0, q_arm, lms
     lc = cfg.learner_config()
-    if cfg.method == "naive":
+
+    def naive():
         predicts = learner.readiness(lc, model, x_d) > cfg.w_cut
         q_pred = arm_lib.wrap(a, learner.predict(lc, model, x_d)[0])
         phase = jnp.where(predicts, _INIT, probe0).astype(jnp.int32)
         return phase, jnp.where(predicts, q_pred, q_arm), lms
-    x_t = ascend(cfg, model, x_d)
-    q0 = arm_lib.wrap(a, learner.predict(lc, model, x_t)[0])
-    return jnp.asarray(_INIT, jnp.int32), q0, lms
+
+    def integrated():
+        x_t = ascend(cfg, model, x_d)
+        q0 = arm_lib.wrap(a, learner.predict(lc, model, x_t)[0])
+        return jnp.asarray(_INIT, jnp.int32), q0, lms
+
+    return reach.branch(v, {n: integrated for n in JACOBIANS} | {"naive": naive})
 
 
-def _init(cfg: PoseConfig, key, sigma) -> _State:
+def _init(cfg: PoseConfig, key, sigma, variant=None) -> _State:
     """Draws of one run: the initial training set (its movements are the first, uncounted
-    iterations of the loop) and the targets."""
+    iterations of the loop) and the targets. variant: the traced index in reach.SHARED
+    that the shared program reads (None: cfg's own)."""
     a = cfg.arm_model()
     n, dt = a.n_joints, cfg.dtype
     sigma = jnp.asarray(sigma, dt)
@@ -412,7 +421,9 @@ def _init(cfg: PoseConfig, key, sigma) -> _State:
         pre=jnp.asarray(0, jnp.int32), q_init=q_init, k_pre=jax.random.fold_in(k_init, 1),
         q0=zq, lms=lm.init(zq, jnp.zeros((N_IN,), dt), cfg.lam0),
         J=jnp.zeros((N_IN, n), dt), probes=jnp.zeros((n, N_IN), dt),
-        fd_done=jnp.asarray(False), moves_t=jnp.asarray(0, jnp.int32),
+        fd_done=jnp.asarray(False),
+        variant=jnp.asarray(cfg.variant_index() if variant is None else variant, jnp.int32),
+        moves_t=jnp.asarray(0, jnp.int32),
         probes_t=jnp.asarray(0, jnp.int32), m=jnp.asarray(0, jnp.int32),
         n_upd=jnp.asarray(0, jnp.int32), model=model, sigma=sigma, k_noise=k_noise,
         targets=targets, ref_R=ref_R,
@@ -423,11 +434,11 @@ def _init(cfg: PoseConfig, key, sigma) -> _State:
         out_q=jnp.zeros((T, n), dt), out_overflow=jnp.asarray(0, jnp.int32))
 
 
-def _move(cfg: PoseConfig, s: _State, ex: lwpr.Execution | None = None):
+def _move(cfg: PoseConfig, s: _State, ex: lwpr.Execution | None = None, shared: bool = False):
     """One arm movement: command, measure, train, LM bookkeeping. Returns (state, go, q,
     x) with go where a target is done (or the initial set ends) and the next one needs
     `_start`; phase, q0 and lms are as if go were false. ex: how the learner's update
-    executes (`PoseConfig.learner_config`)."""
+    executes (`PoseConfig.learner_config`); shared: the variant is the state's."""
     a = cfg.arm_model()
     n = a.n_joints
     T = cfg.n_targets
@@ -473,46 +484,20 @@ def _move(cfg: PoseConfig, s: _State, ex: lwpr.Execution | None = None):
     last_probe = is_probe & (j == n - 1)
 
     trial = jnp.asarray(n + 1, jnp.int32)
-    probe1 = jnp.asarray(1, jnp.int32)
     nxt_probe = jnp.where(last_probe, trial, s.phase + 1).astype(jnp.int32)
     J_probe = jnp.where(last_probe, lm.fd_jacobian(x_acc, probes, cfg.fd_h), s.J)
     after_probe = jnp.where(is_probe, nxt_probe, trial)
-    fd_done = s.fd_done
-    if cfg.method in ("lm", "naive"):
-        J = J_probe
-        phase = jnp.where(is_init | accepted, probe1, after_probe)
-    elif cfg.jacobian == "true":
-        # arm.pose_jacobian's rows from this movement's kinematics pass
-        J_true = jnp.concatenate(
-            [k.jac_pos, cfg.rot_scale * (_log_jac_ref(s.ref_R, k.rot) @ k.jac_rot)], axis=0)
-        J = jnp.where(is_init | accepted, J_true, s.J)
-        phase = trial
-    else:
-        J_new, has_J = model_jacobian(cfg, model, x)
-        jk = cfg.jacobian
-        if jk == "model":
-            want = is_init | accepted
-        elif jk == "broyden":
-            want = is_init
-        elif jk == "hybrid":
-            want = (is_init | accepted) & ~s.fd_done
-        else:  # hybrid_once
-            want = is_init | (accepted & ~s.fd_done)
-        use_model = want & has_J
-        fallback = want & ~has_J
-        J = jnp.where(use_model, J_new, J_probe)
-        if jk == "broyden":
-            J_b = lm.broyden(s.J, q - s.lms.q, x - x_acc)
-            J = jnp.where(is_trial, J_b, J)
-        phase = jnp.where(fallback, probe1, after_probe)
-        if jk in ("hybrid", "hybrid_once"):
-            switch = rejected & ~s.fd_done
-            fresh = accepted & s.fd_done if jk == "hybrid" else jnp.asarray(False)
-            phase = jnp.where(switch | fresh, probe1, phase)
-            fd_done = s.fd_done | switch
-            if cfg.fd_lam_reset:
-                lms = lms._replace(lam=jnp.where(last_probe, jnp.asarray(cfg.lam0, lms.lam.dtype),
-                                                 lms.lam))
+    mv = reach.Movement(is_init, is_trial, accepted, rejected, last_probe, J_probe, after_probe,
+                        trial, lms)
+    J, phase, fd_done, lms = reach.branch(
+        s.variant if shared else cfg.variant,
+        reach.jacobian_rules(
+            cfg, s, mv,
+            # arm.pose_jacobian's rows from this movement's kinematics pass
+            lambda: jnp.concatenate(
+                [k.jac_pos, cfg.rot_scale * (_log_jac_ref(s.ref_R, k.rot) @ k.jac_rot)], axis=0),
+            lambda: model_jacobian(cfg, model, x),
+            lambda J: lm.broyden(J, q - s.lms.q, x - x_acc)))
     phase = jnp.asarray(phase, jnp.int32)
 
     # Target bookkeeping; a finished run (t == T) records nothing more.
@@ -555,9 +540,10 @@ def _log_jac_ref(ref_R, rot):
     return so3.log_jacobian(so3.log(ref_R.T @ rot)) @ ref_R.T
 
 
-def _start(cfg: PoseConfig, s: _State, go, q, x):
+def _start(cfg: PoseConfig, s: _State, go, q, x, shared: bool = False):
     T = cfg.n_targets
-    ph, q0, lms = _setup(cfg, s.model, q, x, s.targets[jnp.minimum(s.t, T - 1)])
+    ph, q0, lms = _setup(cfg, s.model, q, x, s.targets[jnp.minimum(s.t, T - 1)],
+                         s.variant if shared else None)
 
     def sel(new, old):
         return jnp.where(go, new, old)
@@ -565,13 +551,15 @@ def _start(cfg: PoseConfig, s: _State, go, q, x):
     return sel(ph, s.phase).astype(jnp.int32), sel(q0, s.q0), jax.tree.map(sel, lms, s.lms)
 
 
-def _parts(cfg: PoseConfig, ex: lwpr.Execution):
-    """The two halves of `_step` for one run, the learner executing as ex."""
-    return functools.partial(_move, cfg, ex=ex), functools.partial(_start, cfg)
+def _parts(cfg: PoseConfig, ex: lwpr.Execution, shared: bool = False):
+    """The two halves of `_step` for one run, the learner executing as ex (shared: the
+    variant is the state's)."""
+    return (functools.partial(_move, cfg, ex=ex, shared=shared),
+            functools.partial(_start, cfg, shared=shared))
 
 
-def _step(cfg: PoseConfig, s: _State) -> _State:
-    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop")), s)
+def _step(cfg: PoseConfig, s: _State, shared: bool = False) -> _State:
+    return lanes_lib.move_then_start(*_parts(cfg, lanes_lib.execution("loop"), shared), s)
 
 
 def oracle(cfg: PoseConfig, targets, q_start, ref_R):
@@ -632,9 +620,10 @@ def _check_cfg(cfg):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _run_jit(cfg: PoseConfig, key, sigma) -> PoseResult:
-    s = _init(cfg, key, sigma)
-    s = jax.lax.while_loop(lambda s: s.t < cfg.n_targets, functools.partial(_step, cfg), s)
+def _run_jit(cfg: PoseConfig, key, sigma, variant=None) -> PoseResult:
+    s = _init(cfg, key, sigma, variant)
+    step = functools.partial(_step, cfg, shared=variant is not None)
+    s = jax.lax.while_loop(lambda s: s.t < cfg.n_targets, step, s)
     return _result(cfg, s, key)
 
 
@@ -643,15 +632,16 @@ def run(cfg: PoseConfig, key, sigma) -> PoseResult:
     _check_cfg(cfg)
     _check_sigma(sigma)
     with cfg.precision_scope():
-        return _run_jit(cfg, key, sigma)
+        pcfg, variant = cfg.program("loop")
+        return _run_jit(pcfg, key, sigma, variant)
 
 
 CHUNK_MOVES = 256
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _batch_init(cfg: PoseConfig, keys, sigmas) -> _State:
-    init = functools.partial(_init, cfg)
+def _batch_init(cfg: PoseConfig, keys, sigmas, variant=None) -> _State:
+    init = functools.partial(_init, cfg, variant=variant)
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
@@ -660,9 +650,11 @@ def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap"):
     """Up to k movements of every lane (fewer if all finish first): (state, targets done
     by the slowest lane). lanes: "vmap" (lockstep) or "loop" (each lane its own loop;
     jlearn.lanes). A finished lane records nothing more, so the result does not depend
-    on how the loop is cut into chunks."""
+    on how the loop is cut into chunks. Looped, a reach.SHARED variant reads its variant
+    from the state (`ProtocolConfig.program`)."""
     T = cfg.n_targets
-    s = lanes_lib.advance(functools.partial(_parts, cfg), lanes, lambda st: st.t < T, k, s)
+    shared = lanes == "loop" and cfg.variant_index() >= 0
+    s = lanes_lib.advance(lambda ex: _parts(cfg, ex, shared), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
 
@@ -693,7 +685,8 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
         sigmas = jnp.asarray(sigmas, cfg.dtype).reshape(-1)
         keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
         mode = lanes_lib.resolve(lanes, cfg.learns)
-        s = _batch_init(cfg, keys, sigmas)
+        cfg, variant = cfg.program(mode)
+        s = _batch_init(cfg, keys, sigmas, variant)
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:

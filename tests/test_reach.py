@@ -456,6 +456,43 @@ def test_sigma_is_traced_no_recompile(caplog):
     assert sum(_batch_compile(rec.getMessage()) for rec in caplog.records) >= 1
 
 
+def test_shared_variants_compile_one_program(caplog):
+    """naive, integrated (hybrid), hybrid_once and model advance in their own loops through
+    one compiled program, the variant a traced index: after the first, the others
+    compile nothing; lm, broyden and true keep programs of their own."""
+    small = dict(n_per_cluster=1, max_moves=6, lwpr=dict(max_rfs=16))
+    cfgs = [reach.ReachConfig(method="naive", **small)] + [
+        reach.ReachConfig(method="integrated", jacobian=j, **small)
+        for j in ("hybrid", "hybrid_once", "model")]
+    assert len({c.shared_config() for c in cfgs}) == 1
+    assert [c.variant_index() for c in cfgs] == [0, 1, 2, 3]
+    for c in (reach.ReachConfig(method="lm", **small),
+              reach.ReachConfig(method="integrated", jacobian="broyden", **small),
+              reach.ReachConfig(method="integrated", jacobian="true", **small)):
+        assert c.variant_index() == -1 and c.shared_config() is c
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    counts = []
+    for c in cfgs:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+            reach.run_batch(c, keys, (0.03,), lanes="loop")
+        counts.append(sum(_batch_compile(rec.getMessage()) for rec in caplog.records))
+    assert counts[0] >= 1 and counts[1:] == [0, 0, 0], counts
+
+
+@pytest.mark.parametrize("jk", [pytest.param("hybrid_once", marks=pytest.mark.slow), "model"])
+def test_shared_program_runs_the_variant_of_its_config(jk):
+    """A run through the shared program (`run`: the variant traced) equals the run through
+    the config's own program (the variant static) movement for movement, its errors up to
+    the rounding of two programs (1.5e-6 dm seen after a capped target's 30 movements)."""
+    cfg = reach.ReachConfig(method="integrated", jacobian=jk, **LEARN)
+    with cfg.precision_scope():
+        own = reach._run_jit(cfg, KEY_REF, SIGMA_REF)
+    shared = _run(cfg, 3)
+    np.testing.assert_array_equal(np.asarray(shared.moves), np.asarray(own.moves))
+    np.testing.assert_allclose(np.asarray(shared.error), np.asarray(own.error), rtol=0, atol=1e-4)
+
+
 def test_progress_callback_between_chunks():
     cfg = reach.ReachConfig(method="lm", n_per_cluster=6, max_moves=10)  # 24 targets
     calls = []

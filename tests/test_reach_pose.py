@@ -188,6 +188,40 @@ def test_learning_run_trains_on_every_movement():
 
 
 @pytest.mark.slow
+def test_naive_and_integrated_share_one_program_that_runs_each_variant():
+    """Looped pose runs of naive and integrated go through one compiled program (the
+    variant traced): the second compiles nothing, and each equals the run of its own
+    program (the variant static) movement for movement."""
+    import logging
+
+    cfgs = [rp.PoseConfig(method=m, **TINY) for m in ("naive", "integrated")]
+    assert cfgs[0].shared_config() == cfgs[1].shared_config()
+    key = jax.random.PRNGKey(4)
+    messages = []
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            messages.append(record.getMessage())
+
+    h = Catch(level=logging.WARNING)
+    logging.getLogger("jax").addHandler(h)
+    try:
+        runs = []
+        for c in cfgs:
+            messages.clear()
+            with jax.log_compiles(True):
+                runs.append(rp.run(c, key, 0.004))
+            compiled = any("_run_jit" in m for m in messages)
+            assert compiled == (c is cfgs[0]), (c.method, messages)
+    finally:
+        logging.getLogger("jax").removeHandler(h)
+    for c, shared in zip(cfgs, runs):
+        with c.precision_scope():
+            own = rp._run_jit(c, key, 0.004)
+        np.testing.assert_array_equal(np.asarray(shared.moves), np.asarray(own.moves))
+
+
+@pytest.mark.slow
 def test_oracle_reaches_near_singular_targets():
     """DLS with the true Jacobian reaches desired poses with joints 5 and 7 near parallel."""
     cfg = rp.PoseConfig(**{**TINY, "oracle_iterations": 60}, singular=True)

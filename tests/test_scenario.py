@@ -331,7 +331,9 @@ def test_learner_interface_keeps_the_lwpr_numbers(small_run):
     got = [[r["phase"]] + [r[k] for k in keys] for r in rows]
     for g, want in zip(got, SMALL_ROWS_LWPR):
         assert g[0] == want[0] and g[2:5] == want[2:5] and g[-1] == want[-1], (g, want)
-        np.testing.assert_allclose(g[1:2] + g[5:8], want[1:2] + want[5:8], rtol=1e-6, atol=0)
+        # float32 means over a run: another CPU's vector code rounds them otherwise (1.3e-5
+        # relative on one AMD EPYC, the counts above unchanged)
+        np.testing.assert_allclose(g[1:2] + g[5:8], want[1:2] + want[5:8], rtol=1e-4, atol=0)
 
 
 def test_pca_facts(small_run):

@@ -137,7 +137,6 @@ hydra:
     - out=results/reach_pose/precision
     - progress=false
     - experiment.runs=100
-    - report.enabled=false
   job:
     name: app
     chdir: null
@@ -302,7 +301,7 @@ noise:
   - medium
   - high
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true

@@ -137,7 +137,6 @@ hydra:
     - out=results/reach_pose/singular
     - progress=false
     - experiment.runs=100
-    - report.enabled=false
   job:
     name: app
     chdir: null
@@ -298,7 +297,7 @@ noise:
   labels:
   - medium
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true

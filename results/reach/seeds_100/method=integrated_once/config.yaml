@@ -39,6 +39,8 @@ method:
   fd_lam_reset: false
   ascent_steps: 8
   bisect_steps: 8
+learner:
+  name: lwpr
 lwpr:
   max_rfs: 128
   norm_in: 15.0
@@ -60,6 +62,21 @@ lwpr:
   kernel: gaussian
   max_proj: null
   prune_rule: wider
+mlp:
+  hidden:
+  - 32
+  - 32
+  activation: tanh
+  optimizer: adam
+  learning_rate: 0.003
+  steps_per_sample: 4
+  window: 1024
+  batch: 32
+  ensemble: 2
+  norm_in: 15.0
+  norm_out: 1.0
+  radius: 0.05
+  seed: 0
 noise:
   levels:
   - 0.005
@@ -79,8 +96,10 @@ jax:
   cache_dir: ~/.cache/jlearn/jax
   preallocate: null
   x64: false
+  cpu_fusion_emitters: null
 sweep_name: seeds_100
 out: results/reach/seeds_100
 progress: false
+lanes: auto
 resume: true
 lock_timeout: -1.0

@@ -32,26 +32,37 @@ hydra:
       each job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;\n\
       `default` when it has none), the report in <out>/report/. `out=DIR` writes\n\
       elsewhere (the committed references: the commands in results/*/README.md).\n\
-      \nResume: rerun the same command and jobs whose results pass their checks (same\n\
+      \nLanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap)\
+      \ or each\nin its own loop (lanes=loop); lanes=auto (default) loops for the\
+      \ learning methods on\na CPU and runs lockstep elsewhere (jlearn.lanes).\n\n\
+      Resume: rerun the same command and jobs whose results pass their checks (same\n\
       config and code, shapes, value sanity) are skipped; a failing file is redone\
       \ and\nthe log says why (resume=false redoes all). A job folder is locked while\
       \ a process\nwrites it; another process waits (lock_timeout=S: gives up after\
       \ S seconds).\n\nConfig groups (choose with GROUP=OPTION, set values with GROUP.KEY=VALUE):\n\
-      \  experiment     reach (default) | drive (PCA 32) | drive_chapter (PCA 256)\
-      \ | drive_fast (= drive)\n  method         lm | naive | integrated | integrated_once\
-      \ | integrated_model | integrated_broyden | integrated_true\n  arm         \
-      \   planar3 | planar3_limited        (arm.wrap=all|first)\n  noise         \
-      \ paper | low | medium | high\n  lwpr           reach | narrow | wide | drive\
-      \     (e.g. lwpr.init_D=800, lwpr.max_rfs=256; experiment=drive picks drive)\n\
+      \  experiment     reach (default) | reach_pose (7-DoF arm, 6-DoF poses) | drive\
+      \ (PCA 32) | drive_chapter (PCA 256) | drive_fast (= drive)\n  method      \
+      \   lm | naive | integrated | integrated_once | integrated_model | integrated_broyden\
+      \ | integrated_true\n  arm            planar3 | planar3_limited        (arm.wrap=all|first);\
+      \ kuka_lwr (experiment=reach_pose)\n  world          chapter (default) | random\
+      \       (experiment=drive: the chapter's track, or one world drawn per seed)\n\
+      \  noise          paper | low | medium | high\n  learner        lwpr (default)\
+      \ | mlp              (the learnt model; docs/learners.md)\n  lwpr          \
+      \ reach | narrow | wide | drive     (e.g. lwpr.init_D=800, lwpr.max_rfs=256;\
+      \ experiment=drive picks drive)\n  mlp            the MLP's settings       \
+      \         (e.g. mlp.hidden=[64,64], mlp.steps_per_sample=4, mlp.window=1024)\n\
       \  hydra/launcher basic | joblib | local_processes | submitit_local | submitit_slurm\
       \ | slurm_gpu | ray\n\nExamples:\n  jlearn                                 \
       \        the chapter's sweep\n  jlearn -cd sweeps -cn seeds_100            \
       \    a named sweep (sweeps/README.md)\n  jlearn method=naive experiment.runs=5\
-      \ hydra.mode=RUN   one job\n  jlearn experiment.precision=float32 arm.wrap=first\
-      \      other settings\n  jlearn experiment=drive                        the\
-      \ driving scenario\n  jlearn-report outputs/reach/paper              rebuild\
-      \ a report\n\nThe composed config (every value; `--cfg job` prints it alone):\n\
-      \n$CONFIG"
+      \ hydra.mode=RUN   one job\n  jlearn learner=mlp                           \
+      \  the chapter's sweep with the online MLP\n  jlearn experiment.precision=float32\
+      \ arm.wrap=first      other settings\n  jlearn experiment=drive            \
+      \            the driving scenario\n  jlearn experiment=drive world=random experiment.seeds=4\
+      \   driving over randomised worlds\n  jlearn experiment=reach_pose arm=kuka_lwr\
+      \      6-DoF pose reaching with the 7-DoF arm\n  jlearn-report outputs/reach/paper\
+      \              rebuild a report\n\nThe composed config (every value; `--cfg\
+      \ job` prints it alone):\n\n$CONFIG"
   hydra_help:
     template: 'Hydra (${hydra.runtime.version})
 
@@ -147,6 +158,7 @@ hydra:
         - hydra/launcher
         - hydra.launcher.n_jobs
         - progress
+        - lanes
         - resume
         - lock_timeout
         - report.enabled
@@ -176,7 +188,9 @@ hydra:
     output_dir: /work/main/results/reach/ablation_wrap/arm.wrap=all,method=integrated
     choices:
       experiment: reach
+      mlp: reach_schema
       lwpr: reach
+      learner: lwpr
       noise: paper
       method: integrated
       arm: planar3

@@ -2,4 +2,3 @@
 - out=results/reach_pose/precision
 - progress=False
 - experiment.runs=100
-- report.enabled=False

@@ -97,7 +97,7 @@ noise:
   - medium
   - high
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true

@@ -93,7 +93,7 @@ noise:
   labels:
   - medium
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true

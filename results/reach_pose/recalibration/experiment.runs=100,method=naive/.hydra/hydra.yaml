@@ -138,7 +138,6 @@ hydra:
     - out=results/reach_pose/recalibration
     - progress=False
     - experiment.runs=100
-    - report.enabled=False
   job:
     name: app
     chdir: null

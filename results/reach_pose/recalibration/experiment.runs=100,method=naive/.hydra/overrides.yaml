@@ -2,4 +2,3 @@
 - out=results/reach_pose/recalibration
 - progress=False
 - experiment.runs=100
-- report.enabled=False

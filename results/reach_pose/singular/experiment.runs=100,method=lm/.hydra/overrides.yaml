@@ -2,4 +2,3 @@
 - out=results/reach_pose/singular
 - progress=False
 - experiment.runs=100
-- report.enabled=False

@@ -87,7 +87,7 @@ noise:
   - medium
   - high
 report:
-  enabled: false
+  enabled: true
   last_n: 100
   n_boot: 10000
   plots: true
@@ -96,8 +96,10 @@ jax:
   cache_dir: ~/.cache/jlearn/jax
   preallocate: null
   x64: false
+  cpu_fusion_emitters: null
 sweep_name: learners_reach
 out: results/learners/reach
 progress: false
+lanes: auto
 resume: true
 lock_timeout: -1.0

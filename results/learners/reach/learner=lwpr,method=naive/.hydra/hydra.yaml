@@ -32,7 +32,10 @@ hydra:
       each job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;\n\
       `default` when it has none), the report in <out>/report/. `out=DIR` writes\n\
       elsewhere (the committed references: the commands in results/*/README.md).\n\
-      \nResume: rerun the same command and jobs whose results pass their checks (same\n\
+      \nLanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap)\
+      \ or each\nin its own loop (lanes=loop); lanes=auto (default) loops for the\
+      \ learning methods on\na CPU and runs lockstep elsewhere (jlearn.lanes).\n\n\
+      Resume: rerun the same command and jobs whose results pass their checks (same\n\
       config and code, shapes, value sanity) are skipped; a failing file is redone\
       \ and\nthe log says why (resume=false redoes all). A job folder is locked while\
       \ a process\nwrites it; another process waits (lock_timeout=S: gives up after\
@@ -136,7 +139,6 @@ hydra:
     - learner=lwpr
     - out=results/learners/reach
     - progress=False
-    - report.enabled=False
   job:
     name: app
     chdir: null
@@ -156,6 +158,7 @@ hydra:
         - hydra/launcher
         - hydra.launcher.n_jobs
         - progress
+        - lanes
         - resume
         - lock_timeout
         - report.enabled

@@ -2,4 +2,3 @@
 - learner=lwpr
 - out=results/learners/reach
 - progress=False
-- report.enabled=False

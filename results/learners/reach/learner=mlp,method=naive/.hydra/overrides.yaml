@@ -2,4 +2,3 @@
 - learner=mlp
 - out=results/learners/reach
 - progress=False
-- report.enabled=False

@@ -76,7 +76,7 @@ def timed_batch(cfg, keys, sigmas, lanes="auto"):
         init = rp._batch_init.lower(cfg, keys, s, variant).compile()
         st = init(keys, s, variant)
         chunk = jnp.asarray(rp.CHUNK_MOVES, jnp.int32)
-        advance = rp._advance.lower(cfg, chunk, st, mode).compile()
+        advance = rp._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
         result = rp._batch_result.lower(cfg, st, keys).compile()
         t1 = time.perf_counter()
         while True:

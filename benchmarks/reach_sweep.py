@@ -88,7 +88,7 @@ def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
         init = reach._batch_init.lower(cfg, k, s, variant).compile()
         st = init(k, s, variant)
         chunk = jnp.asarray(reach.CHUNK_MOVES, jnp.int32)
-        advance = reach._advance.lower(cfg, chunk, st, mode).compile()
+        advance = reach._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
         result = reach._batch_result.lower(cfg, st).compile()
         t1, p1 = time.perf_counter(), time.process_time()
         while True:

@@ -321,7 +321,7 @@ class ReachConfig(ProtocolConfig):
         if self.learner == "mlp":
             return self.mlp
         return learner_lib.LWPRLearner(self.lwpr, self.cutoff,
-                                       execution or lanes_lib.execution("loop"))
+                                       lanes_lib.execution("loop") if execution is None else execution)
 
 
 class ReachResult(NamedTuple):
@@ -830,16 +830,15 @@ def _batch_init(cfg: ReachConfig, keys, sigmas, variant=None) -> _State:
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap"):
+@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap", shared: bool = False):
     """Up to k movements of every lane, fewer if all lanes finish first:
     (state, targets done by the slowest lane); k is traced. lanes: "vmap"
     (lockstep) or "loop" (each lane its own loop; jlearn.lanes). A finished lane
     records nothing more (see _move), so the result does not depend on how the
-    loop is cut into chunks. Looped, a SHARED variant reads its variant from the
-    state (`_program`)."""
+    loop is cut into chunks. shared: the program is the shared one, reading the
+    variant from the state (`ProtocolConfig.program` gave a variant)."""
     T = cfg.n_targets
-    shared = lanes == "loop" and cfg.variant_index() >= 0
     s = lanes_lib.advance(lambda ex: _parts(cfg, ex, shared), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
@@ -909,7 +908,7 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:
-            s, tmin = _advance(cfg, k, s, mode)
+            s, tmin = _advance(cfg, k, s, mode, variant is not None)
             tmin = int(tmin)
             if tmin >= T:
                 break

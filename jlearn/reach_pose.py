@@ -232,7 +232,7 @@ class PoseConfig(reach.ProtocolConfig):
         """The learner of this experiment (jlearn.learner interface), executing as
         `execution` (default: as one run in its own loop, `lanes.execution`)."""
         return learner.LWPRLearner(self.lwpr, cutoff=self.cutoff,
-                                   execution=execution or lanes_lib.execution("loop"))
+                                   execution=lanes_lib.execution("loop") if execution is None else execution)
 
 
 class PoseResult(NamedTuple):
@@ -645,15 +645,14 @@ def _batch_init(cfg: PoseConfig, keys, sigmas, variant=None) -> _State:
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap"):
+@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap", shared: bool = False):
     """Up to k movements of every lane (fewer if all finish first): (state, targets done
     by the slowest lane). lanes: "vmap" (lockstep) or "loop" (each lane its own loop;
     jlearn.lanes). A finished lane records nothing more, so the result does not depend
-    on how the loop is cut into chunks. Looped, a reach.SHARED variant reads its variant
-    from the state (`ProtocolConfig.program`)."""
+    on how the loop is cut into chunks. shared: the program is the shared one, reading the
+    variant from the state (`ProtocolConfig.program` gave a variant)."""
     T = cfg.n_targets
-    shared = lanes == "loop" and cfg.variant_index() >= 0
     s = lanes_lib.advance(lambda ex: _parts(cfg, ex, shared), lanes, lambda st: st.t < T, k, s)
     return s, jnp.min(s.t)
 
@@ -690,7 +689,7 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
         k = jnp.asarray(chunk, jnp.int32)
         last = -1
         while True:
-            s, tmin = _advance(cfg, k, s, mode)
+            s, tmin = _advance(cfg, k, s, mode, variant is not None)
             tmin = int(tmin)
             if tmin >= T:
                 break

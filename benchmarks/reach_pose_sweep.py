@@ -66,24 +66,24 @@ def kinematics_us(arm_name="kuka_lwr", n=50):
 
 
 def timed_batch(cfg, keys, sigmas, lanes="auto"):
-    """(compile_s, run_s, result): AOT-compile run_batch's programs, then drive the chunks."""
+    """(compile_s, run_s, result): AOT-compile run_batch's programs for a group of runs,
+    then drive the chunks as run_batch does (lanes.drive, a host thread per group)."""
     T = cfg.n_targets
     mode = lanes_lib.resolve(lanes, cfg.learns)
     cfg, variant = cfg.program(mode)  # the shared program of a looped variant
     with cfg.precision_scope():
         s = jnp.asarray(sigmas, cfg.dtype)
+        parts = lanes_lib.host_parts(mode, keys.shape[0])  # groups of runs, a thread each
+        group = keys[:-(-keys.shape[0] // parts)]
         t0 = time.perf_counter()
-        init = rp._batch_init.lower(cfg, keys, s, variant).compile()
-        st = init(keys, s, variant)
+        init = rp._batch_init.lower(cfg, group, s, variant).compile()
+        st = init(group, s, variant)
         chunk = jnp.asarray(rp.CHUNK_MOVES, jnp.int32)
         advance = rp._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
-        result = rp._batch_result.lower(cfg, st, keys).compile()
+        result = rp._batch_result.lower(cfg, st, group).compile()
         t1 = time.perf_counter()
-        while True:
-            st, tmin = advance(chunk, st)
-            if int(tmin) >= T:
-                break
-        out = jax.device_get(result(st, keys))
+        out = lanes_lib.drive(lambda ks, sg: init(ks, sg, variant), advance, result, keys, s,
+                              T, rp.CHUNK_MOVES, parts=parts, scope=cfg.precision_scope)
         t2 = time.perf_counter()
     return t1 - t0, t2 - t1, rp.PoseResult(*(np.asarray(v) for v in out))
 

@@ -15,6 +15,8 @@ Modes (combinable):
 
 --lanes vmap,loop times each variant with the lanes advancing in lockstep and in
 one loop per lane (jlearn.lanes; run_batch's "auto" picks per backend and method).
+--threads 1,auto times looped lanes driven from one host thread and from one per core
+(lanes.host_parts, run_batch's choice), and checks that both give the same arrays.
 
 Writes a Markdown table to results/bench/reach_sweep_<platform>.md.
 """
@@ -69,12 +71,14 @@ def machine() -> list[str]:
 CPU_TIMES = []  # (compile, run) process CPU seconds of each timed_batch call
 
 
-def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
+def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto", threads="auto"):
     """(compile_s, run_s, result): AOT-compile run_batch's programs (initial
-    states, a chunk of movements, results), then drive the chunks as
-    run_batch does (wall seconds; process CPU seconds are appended to
+    states, a chunk of movements, results) for a group of runs, then drive the
+    chunks as run_batch does (lanes.drive: looped lanes on a CPU in one group per
+    core, a host thread each; wall seconds; process CPU seconds are appended to
     CPU_TIMES, a load-independent check on a shared machine). lanes as in
-    run_batch ("auto" resolves as there)."""
+    run_batch ("auto" resolves as there); threads: host threads (groups of runs),
+    "auto" as run_batch chooses."""
     shard = devices is None or len(devices) > 1
     T = cfg.n_targets
     with cfg.precision_scope():
@@ -84,18 +88,20 @@ def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto"):
         n_dev = len(k.sharding.device_set) if hasattr(k, "sharding") else 1
         mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
         cfg, variant = cfg.program(mode)  # the shared program of a looped variant
+        parts = lanes_lib.host_parts(mode, R, n_dev)  # groups of runs, a host thread each
+        if threads != "auto":
+            parts = min(int(threads), R) if mode == "loop" else 1
+        group = k[:-(-k.shape[0] // parts)]
         t0, p0 = time.perf_counter(), time.process_time()
-        init = reach._batch_init.lower(cfg, k, s, variant).compile()
-        st = init(k, s, variant)
+        init = reach._batch_init.lower(cfg, group, s, variant).compile()
+        st = init(group, s, variant)
         chunk = jnp.asarray(reach.CHUNK_MOVES, jnp.int32)
         advance = reach._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
         result = reach._batch_result.lower(cfg, st).compile()
         t1, p1 = time.perf_counter(), time.process_time()
-        while True:
-            st, tmin = advance(chunk, st)
-            if int(tmin) >= T:
-                break
-        out = jax.device_get(result(st))
+        out = lanes_lib.drive(lambda ks, sg: init(ks, sg, variant), advance,
+                              lambda st, ks: result(st), k, s, T, reach.CHUNK_MOVES,
+                              parts=parts, scope=cfg.precision_scope)
         t2, p2 = time.perf_counter(), time.process_time()
     CPU_TIMES.append((p1 - p0, p2 - p1))
     res = reach.ReachResult(*(np.asarray(v)[:, :R] for v in out))
@@ -181,6 +187,8 @@ def main(argv=None):
     ap.add_argument("--old", default="", help="with --app: also a git worktree of this revision")
     ap.add_argument("--app-reps", type=int, default=1)
     ap.add_argument("--lanes", default="auto", help="comma list of auto, vmap, loop")
+    ap.add_argument("--threads", default="auto",
+                    help="comma list of host thread counts for looped lanes (1, 2, auto)")
     ap.add_argument("--no-sweep", action="store_true", help="skip the 10-run chapter sweep")
     ap.add_argument("--sweep-runs", type=int, default=10)
     ap.add_argument("--runs", default="", help="comma list of runs per cell to time, e.g. 10,100,1000,10000")
@@ -213,6 +221,11 @@ def main(argv=None):
     sig = jnp.asarray(SIGMAS)
     lines = ["# Reaching sweep: wall time", ""] + [x for x in machine() if x] + [""]
     modes = [lanes_lib.check(m) for m in args.lanes.split(",") if m]
+    threads = [t for t in args.threads.split(",") if t]
+    for t in threads:
+        if t != "auto" and not (t.isdigit() and int(t) >= 1):
+            raise SystemExit(f"--threads {t!r}: expected a count >= 1 or 'auto'")
+    runs_of = [(lm_, th) for lm_ in modes for th in threads]
 
     if args.app:
         app_times(args.old, args.app_reps, lines, flush)
@@ -226,23 +239,27 @@ def main(argv=None):
                   "|---|---|---|---|---|"]
         results, tc, tr = {}, 0.0, 0.0
         t_all = time.perf_counter()
-        by_mode = {}
+        by_mode, by_threads = {}, {}
         for m, cfg in cfgs.items():
-            for lm_ in modes:
-                c, r, res = timed_batch(cfg, keys, sig, lanes=lm_)
+            for lm_, th in runs_of:
+                c, r, res = timed_batch(cfg, keys, sig, lanes=lm_, threads=th)
                 mode = lanes_lib.resolve(lm_, cfg.learns)
                 results.setdefault(m, res)
-                by_mode.setdefault(m, {})[mode] = res
-                if lm_ == modes[0]:
+                by_mode.setdefault(m, {}).setdefault(mode, res)
+                by_threads.setdefault(m, {})[th] = res
+                if (lm_, th) == runs_of[0]:
                     tc, tr = tc + c, tr + r
                 pc, pr = CPU_TIMES[-1]
                 tag = f" [{lm_ if lm_ == mode else f'{lm_}: {mode}'}]" if len(modes) > 1 or lm_ != "auto" else ""
+                if len(threads) > 1:
+                    tag += f" [threads {th}]"
                 lines.append(f"| {m}{tag} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
                 print(lines[-1], flush=True)
                 flush()
         t_all = time.perf_counter() - t_all
-        pcs = np.sum(CPU_TIMES[::len(modes)][-len(cfgs):], axis=0)
-        lines += [f"| **all** | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
+        pcs = np.sum(CPU_TIMES[::len(runs_of)][-len(cfgs):], axis=0)
+        first = f" [threads {runs_of[0][1]}]" if len(threads) > 1 else ""  # sums the first of each
+        lines += [f"| **all**{first} | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
                   f"{pcs[0]:.1f} / {pcs[1]:.1f} |", "",
                   "Sanity figures (mean over runs; CI over runs of the per-run mean; Tp = movements "
                   "per cluster, the chapter's totals; max_moves = "
@@ -251,6 +268,16 @@ def main(argv=None):
                   "|---|---|---|---|---|---|---|"]
         for m, res in results.items():
             sanity(m, res, lines)
+        if len(threads) > 1:
+            lines += ["", f"The same runs driven from {' and '.join(threads)} host thread(s): arrays "
+                      "equal to the first's (moves, errors, RF counts, all fields):", "",
+                      "| variant | " + " | ".join(f"threads {t}" for t in threads[1:]) + " |",
+                      "|---|" + "---|" * (len(threads) - 1)]
+            for m, d in by_threads.items():
+                ref = d[threads[0]]
+                same = [all(np.array_equal(np.asarray(getattr(ref, f)), np.asarray(getattr(d[t], f)),
+                                           equal_nan=True) for f in ref._fields) for t in threads[1:]]
+                lines.append(f"| {m} | " + " | ".join("equal" if e else "DIFFERENT" for e in same) + " |")
         pairs = [(m, d["vmap"], d["loop"]) for m, d in by_mode.items() if {"vmap", "loop"} <= set(d)]
         if pairs:
             lines += ["", "The same runs with the lanes in lockstep (vmap) and one loop per lane "

@@ -109,7 +109,7 @@ class JaxConf:
     """JAX process settings, applied before JAX initialises a backend."""
 
     platforms: Optional[str] = "cpu"  # null: JAX picks (GPU if present)
-    cache_dir: Optional[str] = "~/.cache/jlearn/jax"  # persistent compilation cache; null: off
+    cache_dir: Optional[str] = "~/.cache/jlearn/jax"  # compilation cache + kept programs; null: off
     preallocate: Optional[bool] = None  # null: false under multi-process launchers
     x64: bool = False  # the driving scenario's float64 (reaching: experiment.precision)
     # XLA's CPU fusion emitters; null: off for experiment=reach_pose (with them one

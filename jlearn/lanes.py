@@ -22,16 +22,26 @@ The mode also picks how an LWPR learner's update executes (`execution`; results 
 depend on it beyond rounding): a run in its own loop (`loop`, and a single `run`) gathers
 the RFs that take part in a sample, 8 slots a round, since a handful do; lanes in lockstep
 compute every slot, which keeps the lanes' work the same shape.
+
+`drive` is the host side of a batch: compiled chunks of movements until every lane is done,
+progress between them. Looped lanes on a CPU split into one group per core, each group
+driven from a host thread of its own (XLA runs the executions side by side; one thread's
+dispatches would run one after the other): a lane's numbers do not depend on its group.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jlearn import lwpr
 
@@ -57,6 +67,73 @@ def resolve(lanes: str, learns: bool, n_devices: int = 1) -> str:
     if lanes != "auto":
         return lanes
     return "loop" if learns and n_devices == 1 and jax.default_backend() == "cpu" else "vmap"
+
+
+def host_parts(mode: str, n_runs: int, n_devices: int = 1) -> int:
+    """How many groups of runs `drive` advances side by side, each from a host thread: one
+    per core (at most n_runs) for looped lanes on a single CPU device, else 1 (lanes in
+    lockstep, or an accelerator, run as one program)."""
+    if mode != "loop" or n_devices != 1 or jax.default_backend() != "cpu":
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(int(n_runs), cores or 1))
+
+
+def drive(init: Callable, advance: Callable, result: Callable, keys, sigmas, n_targets: int,
+          chunk: int, progress: Callable[[int, int], None] | None = None, parts: int = 1,
+          scope: Callable = contextlib.nullcontext):
+    """The runs of (sigma, key) for every sigma and key, as NumPy arrays of leading axes (S, R).
+
+    init(keys, sigmas) -> s; advance(k, s) -> (s, targets done by the slowest lane), up to k
+    movements (k traced); result(s, keys) -> the tuple of per-lane arrays. The host calls
+    advance in chunks of `chunk` movements until every lane is done, and progress(done,
+    n_targets) between chunks when the slowest lane has moved on, and once at the end.
+    parts > 1: the keys split into that many equal groups (the last key repeated to pad),
+    each advanced from its own thread; `scope()` (the run's precision context, which is
+    per thread) is entered in each. The first chunk of the first group is compiled before
+    the threads start (a chunk of 0 movements), so the program is traced once.
+    """
+    R = keys.shape[0]
+    parts = max(1, min(int(parts), R))
+    size = -(-R // parts)
+    if size * parts > R:
+        keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], size * parts - R, axis=0)], axis=0)
+    groups = [keys[i * size:(i + 1) * size] for i in range(parts)] if parts > 1 else [keys]
+    k = jnp.asarray(chunk, jnp.int32)
+    done = [-1] * len(groups)
+    shown = [-1]
+    lock = threading.Lock()
+
+    def report(i, t):
+        with lock:
+            done[i] = t
+            low = min(done)
+            if progress is not None and low != shown[0] and low < n_targets:
+                progress(low, n_targets)
+                shown[0] = low
+
+    def run(i, s):
+        with scope():
+            while True:
+                s, t = advance(k, s)
+                t = int(t)
+                report(i, t)
+                if t >= n_targets:
+                    return jax.device_get(result(s, groups[i]))
+
+    with scope():
+        states = [init(g, sigmas) for g in groups]
+        if len(groups) > 1:
+            states[0], _ = advance(jnp.asarray(0, jnp.int32), states[0])
+    if len(groups) == 1:
+        outs = [run(0, states[0])]
+    else:
+        with ThreadPoolExecutor(len(groups)) as pool:
+            outs = list(pool.map(run, range(len(groups)), states))
+    if progress is not None:
+        progress(n_targets, n_targets)
+    return tuple(np.concatenate([np.asarray(o[j]) for o in outs], axis=1)[:, :R]
+                 for j in range(len(outs[0])))
 
 
 def execution(mode: str) -> lwpr.Execution:

@@ -36,6 +36,7 @@ from jlearn import learner as learner_lib
 from jlearn import lm
 from jlearn import lwpr
 from jlearn import mlp
+from jlearn import programs
 
 METHODS = ("lm", "naive", "integrated")
 LEARNERS = ("lwpr", "mlp")
@@ -822,7 +823,7 @@ def run(cfg: ReachConfig, key, sigma) -> ReachResult:
 CHUNK_MOVES = 256  # movements of every lane per compiled chunk of run_batch
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@programs.jit(static_argnums=0)
 def _batch_init(cfg: ReachConfig, keys, sigmas, variant=None) -> _State:
     """(S, R) lanes' initial states: vmap over sigmas of vmap over keys (variant: as
     in `_init`, the same for every lane)."""
@@ -830,7 +831,7 @@ def _batch_init(cfg: ReachConfig, keys, sigmas, variant=None) -> _State:
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+@programs.jit(static_argnums=(0, 3, 4))
 def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap", shared: bool = False):
     """Up to k movements of every lane, fewer if all lanes finish first:
     (state, targets done by the slowest lane); k is traced. lanes: "vmap"
@@ -843,7 +844,7 @@ def _advance(cfg: ReachConfig, k, s: _State, lanes: str = "vmap", shared: bool =
     return s, jnp.min(s.t)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@programs.jit(static_argnums=0)
 def _batch_result(cfg: ReachConfig, s: _State) -> ReachResult:
     return lanes_lib.over(functools.partial(_result, cfg))(s)
 
@@ -882,7 +883,10 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
     `chunk` movements of every lane while any lane has targets left; the
     programs (one set per (cfg, S, R); sigma and chunk traced, so new noise
     levels do not recompile) carry no host callbacks, so JAX's persistent
-    compilation cache can keep them. progress(targets_done_min,
+    compilation cache can keep them, and jlearn.programs keeps their executables
+    for a later process to load untraced. Looped lanes on a CPU split into one
+    group of runs per core, each driven from its own host thread (lanes.drive;
+    the numbers do not depend on it). progress(targets_done_min,
     targets_total) is called between chunks when the slowest lane has moved
     on, and once at the end; results do not depend on progress or chunk.
     Everything runs in cfg.precision. With several local devices
@@ -904,18 +908,10 @@ def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], Non
         n_dev = len(keys.sharding.device_set) if hasattr(keys, "sharding") else 1
         mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
         cfg, variant = cfg.program(mode)
-        s = _batch_init(cfg, keys, sigmas, variant)
-        k = jnp.asarray(chunk, jnp.int32)
-        last = -1
-        while True:
-            s, tmin = _advance(cfg, k, s, mode, variant is not None)
-            tmin = int(tmin)
-            if tmin >= T:
-                break
-            if progress is not None and tmin != last:
-                progress(tmin, T)
-                last = tmin
-        out = jax.device_get(_batch_result(cfg, s))
-    if progress is not None:
-        progress(T, T)
+        shared = variant is not None
+    out = lanes_lib.drive(
+        lambda ks, sg: _batch_init(cfg, ks, sg, variant),
+        lambda k, s: _advance(cfg, k, s, mode, shared),
+        lambda s, ks: _batch_result(cfg, s), keys, sigmas, T, chunk, progress,
+        parts=lanes_lib.host_parts(mode, R, n_dev), scope=cfg.precision_scope)
     return ReachResult(*(np.asarray(v)[:, :R] for v in out))

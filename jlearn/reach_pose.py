@@ -54,6 +54,7 @@ from jlearn import arm as arm_lib
 from jlearn import ik, learner, lm, lwpr, reach
 from jlearn import lanes as lanes_lib
 from jlearn import pose as so3
+from jlearn import programs
 
 METHODS = ("lm", "naive", "integrated")
 JACOBIANS = ("hybrid", "hybrid_once", "model", "broyden", "true")
@@ -639,13 +640,13 @@ def run(cfg: PoseConfig, key, sigma) -> PoseResult:
 CHUNK_MOVES = 256
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@programs.jit(static_argnums=0)
 def _batch_init(cfg: PoseConfig, keys, sigmas, variant=None) -> _State:
     init = functools.partial(_init, cfg, variant=variant)
     return jax.vmap(jax.vmap(init, in_axes=(0, None)), in_axes=(None, 0))(keys, sigmas)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 3, 4))
+@programs.jit(static_argnums=(0, 3, 4))
 def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap", shared: bool = False):
     """Up to k movements of every lane (fewer if all finish first): (state, targets done
     by the slowest lane). lanes: "vmap" (lockstep) or "loop" (each lane its own loop;
@@ -657,7 +658,7 @@ def _advance(cfg: PoseConfig, k, s: _State, lanes: str = "vmap", shared: bool = 
     return s, jnp.min(s.t)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@programs.jit(static_argnums=0)
 def _batch_result(cfg: PoseConfig, s: _State, keys) -> PoseResult:
     S = s.t.shape[0]
     kk = jnp.broadcast_to(keys[None], (S,) + keys.shape)
@@ -669,8 +670,10 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
     """Runs for every (sigma, key): PoseResult with leading axes (S, R), on the host.
 
     The host drives the batched movement loop in compiled chunks of up to `chunk`
-    movements of every lane (sigma and chunk traced: new noise levels do not recompile);
-    progress(targets_done_min, targets_total) is called between chunks and at the end.
+    movements of every lane (sigma and chunk traced: new noise levels do not recompile;
+    executables kept by jlearn.programs; looped lanes on a CPU split over its cores,
+    lanes.drive); progress(targets_done_min, targets_total) is called between chunks and
+    at the end.
     lanes: "vmap" (lockstep), "loop" (one loop per lane) or "auto" (loop for the learning
     methods on a CPU; jlearn.lanes).
     """
@@ -685,18 +688,10 @@ def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None
         keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
         mode = lanes_lib.resolve(lanes, cfg.learns)
         cfg, variant = cfg.program(mode)
-        s = _batch_init(cfg, keys, sigmas, variant)
-        k = jnp.asarray(chunk, jnp.int32)
-        last = -1
-        while True:
-            s, tmin = _advance(cfg, k, s, mode, variant is not None)
-            tmin = int(tmin)
-            if tmin >= T:
-                break
-            if progress is not None and tmin != last:
-                progress(tmin, T)
-                last = tmin
-        out = jax.device_get(_batch_result(cfg, s, keys))
-    if progress is not None:
-        progress(T, T)
+        shared = variant is not None
+    out = lanes_lib.drive(
+        lambda ks, sg: _batch_init(cfg, ks, sg, variant),
+        lambda k, s: _advance(cfg, k, s, mode, shared),
+        lambda s, ks: _batch_result(cfg, s, ks), keys, sigmas, T, chunk, progress,
+        parts=lanes_lib.host_parts(mode, keys.shape[0]), scope=cfg.precision_scope)
     return PoseResult(*(np.asarray(v) for v in out))

@@ -104,3 +104,54 @@ def test_execution_per_mode():
     assert lanes.execution("vmap") == lwpr.Execution(learn_chunk=0)
     with pytest.raises(ValueError, match="mode='auto'"):
         lanes.execution("auto")
+
+
+def test_drive_splits_runs_into_host_threads_with_equal_results():
+    """drive over 1, 2 or 3 groups of 5 runs (padded to 6) gives the same arrays,
+    reports progress that only grows and ends at the total, and traces each program
+    once however many threads use it."""
+    T = 7
+    traced = {"init": 0, "advance": 0}
+
+    @jax.jit
+    def init(keys, sigmas):
+        traced["init"] += 1
+        n = jnp.zeros((sigmas.shape[0], keys.shape[0]), jnp.int32)
+        return n, keys[None, :] * sigmas[:, None]
+
+    @jax.jit
+    def advance(k, s):
+        traced["advance"] += 1
+
+        def body(c):
+            i, (n, x) = c
+            go = n < T - (x > 1.0)  # lanes of large x stop one target early...
+            return i + 1, (jnp.where(go, n + 1, n), jnp.where(go, x + jnp.sin(x), x))
+
+        _, (n, x) = jax.lax.while_loop(lambda c: c[0] < k, body, (0, s))
+        return (jnp.where(n == T - 1, T, n), x), jnp.min(n)  # ...then finish
+
+    keys = jnp.asarray([0.1, 0.4, 0.9, 1.3, 0.7], jnp.float32)
+    sigmas = jnp.asarray([1.0, 2.0], jnp.float32)
+    outs = []
+    for parts in (1, 2, 3):
+        traced.update(init=0, advance=0)
+        seen = []
+        out = lanes.drive(init, advance, lambda s, ks: s, keys, sigmas, T, 2,
+                          lambda d, t: seen.append((d, t)), parts=parts)
+        assert [a.shape for a in out] == [(2, 5), (2, 5)]
+        assert seen[-1] == (T, T) and [d for d, _ in seen] == sorted(d for d, _ in seen)
+        assert traced == {"init": 1, "advance": 1}, (parts, traced)  # a new group shape each
+        outs.append(out)
+    for out in outs[1:]:
+        for a, b in zip(out, outs[0]):
+            np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(outs[0][0], np.full((2, 5), T))
+
+
+def test_host_parts():
+    cpu = jax.default_backend() == "cpu"
+    assert lanes.host_parts("vmap", 30) == 1
+    assert lanes.host_parts("loop", 30, n_devices=2) == 1
+    assert lanes.host_parts("loop", 1) == 1
+    assert (lanes.host_parts("loop", 30) >= 1) and (not cpu or lanes.host_parts("loop", 30) <= 30)

@@ -194,7 +194,9 @@ def test_naive_and_integrated_share_one_program_that_runs_each_variant():
     program (the variant static) movement for movement."""
     import logging
 
-    cfgs = [rp.PoseConfig(method=m, **TINY) for m in ("naive", "integrated")]
+    # max_moves of this test only: another test of the same worker must not have compiled
+    # the shared program before (the first run's compile is what shows the counter works)
+    cfgs = [rp.PoseConfig(method=m, **{**TINY, "max_moves": 29}) for m in ("naive", "integrated")]
     assert cfgs[0].shared_config() == cfgs[1].shared_config()
     key = jax.random.PRNGKey(4)
     messages = []

@@ -1,0 +1,204 @@
+"""Compiled programs kept on disk and found again without tracing.
+
+JAX's persistent compilation cache keys a program by its lowered module, so a process that
+finds a program there has still traced and lowered it, which for the reaching protocol's
+batched programs costs seconds per program and job. `jit` here keys a program by what
+determines it instead: the function, its static arguments (frozen config dataclasses, whose
+repr is their value), the abstract values of the other arguments, the jlearn source, JAX's
+version and trace-affecting flags, XLA_FLAGS and the backend. The executable is serialized
+(jax.experimental.serialize_executable) under JAX's cache directory, in `jlearn-programs/`,
+and loaded by a later process without tracing. It is jax.jit on accelerators (`directory`),
+while JAX has no cache directory, for arguments spread over several devices, and for a
+closure (whose name does not say its values).
+
+A program kept here is compiled afresh rather than read from JAX's cache (_without_jax_cache
+says why). A file that does not load (another jaxlib, a torn write) is compiled again and
+replaced; a program that cannot be serialized runs through jax.jit.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import hashlib
+import os
+import pickle
+import threading
+from collections.abc import Callable, Sequence
+
+import jax
+import jaxlib
+
+SUBDIR = "jlearn-programs"
+_PACKAGE = os.path.dirname(os.path.abspath(__file__))
+
+
+@functools.cache
+def source_hash() -> str:
+    """sha256 of every Python file and MJCF model of the installed jlearn package."""
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(_PACKAGE):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for f in sorted(files):
+            if f.endswith((".py", ".xml")):
+                p = os.path.join(root, f)
+                h.update(os.path.relpath(p, _PACKAGE).encode())
+                with open(p, "rb") as fh:
+                    h.update(fh.read())
+    return h.hexdigest()
+
+
+def directory() -> str | None:
+    """Where programs are kept: `jlearn-programs/` in JAX's compilation cache directory;
+    None (programs not kept) while JAX has none, and on accelerators, where a loaded
+    executable's behaviour has not been checked (the XLA:CPU one has: tests/test_programs)."""
+    root = jax.config.jax_compilation_cache_dir
+    if not root or jax.default_backend() != "cpu":
+        return None
+    return os.path.join(os.path.expanduser(root), SUBDIR)
+
+
+def _trace_flags() -> tuple:
+    """The values of JAX's flags that enter jit's own cache key (x64, matmul precision,
+    ...), less objects without a stable value."""
+    try:
+        from jax._src import config as jax_config
+
+        ctx = jax_config.trace_context()
+    except Exception:  # another JAX: the flags that matter here
+        ctx = (jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision)
+    keep = (type(None), bool, int, float, str, enum.Enum)
+    return tuple(v if isinstance(v, keep) else type(v).__name__ for v in ctx)
+
+
+@functools.cache
+def _ffi_ready() -> bool:
+    """Whether the custom-call handlers a loaded CPU executable may call are set up: jax
+    sets up its LAPACK kernels when it lowers a linear-algebra op, which a loaded program
+    never does (jax.export sets them up the same way)."""
+    if jax.default_backend() != "cpu":
+        return True
+    try:
+        from jax._src.lax import linalg
+
+        linalg.initialize_lapack()
+        return True
+    except Exception:  # another JAX: keep to jax.jit on the CPU
+        return False
+
+
+def _without_jax_cache():
+    """A context (this thread) in which jax compiles afresh, not from its persistent cache:
+    an XLA:CPU executable that jax read from its cache serializes without the code of some
+    of its kernels (a process that loads it fails with 'Function ... not found')."""
+    try:
+        from jax._src import config as jax_config
+
+        return jax_config.enable_compilation_cache(False)
+    except Exception:
+        return None
+
+
+def _on_default_device(leaf) -> bool:
+    sharding = getattr(leaf, "sharding", None)
+    if sharding is None:
+        return True
+    devs = sharding.device_set
+    return len(devs) == 1 and next(iter(devs)) == jax.devices()[0]
+
+
+class _Program:
+    """A jitted function whose executables are also kept on disk (module docstring)."""
+
+    def __init__(self, fun: Callable, static_argnums: Sequence[int]):
+        self.fun = fun
+        self.static = tuple(sorted(static_argnums))
+        self.jitted = jax.jit(fun, static_argnums=self.static)
+        self.loaded: dict[str, Callable] = {}
+        self.plain: set[str] = set()  # keys whose program could not be serialized
+        self.lock = threading.Lock()
+        # the key names the function by module and name: a closure or a local function
+        # would share its name with others of other values, so it stays with jax.jit
+        self.keepable = (getattr(fun, "__closure__", None) is None
+                         and "<" not in getattr(fun, "__qualname__", "<"))
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, *args):
+        root = directory()
+        dynamic = [a for i, a in enumerate(args) if i not in self.static]
+        leaves, tree = jax.tree.flatten(dynamic)
+        if (root is None or not self.keepable or not _ffi_ready()
+                or not all(map(_on_default_device, leaves))):
+            return self.jitted(*args)
+        key = self.key(args, leaves, tree)
+        exe = self.loaded.get(key)
+        if exe is None:
+            if key in self.plain:
+                return self.jitted(*args)
+            with self.lock:
+                exe = self.loaded.get(key) or self._load_or_compile(root, key, args)
+        if exe is None:
+            return self.jitted(*args)
+        return exe(*dynamic)
+
+    def key(self, args, leaves, tree) -> str:
+        """What determines the executable of this call (module docstring), hashed."""
+        statics = [(i, type(args[i]).__qualname__, repr(args[i])) for i in self.static
+                   if i < len(args)]
+        avals = [(str(jax.typeof(x)), type(x).__name__) for x in leaves]
+        dev = jax.devices()[0]
+        parts = (self.fun.__module__, self.fun.__qualname__, statics, str(tree), avals,
+                 source_hash(), jax.__version__, jaxlib.__version__, dev.platform, dev.device_kind, dev.client.platform_version,
+                 os.environ.get("XLA_FLAGS", ""), _trace_flags())
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+    def _load_or_compile(self, root: str, key: str, args):
+        from jax.experimental import serialize_executable
+
+        path = os.path.join(root, f"{self.fun.__qualname__.strip('_')}-{key[:32]}.pkl")
+        exe = None
+        if os.path.isfile(path):
+            try:
+                with open(path, "rb") as fh:
+                    payload, in_tree, out_tree = pickle.load(fh)
+                exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+            except Exception:  # another jaxlib, a torn file: compile it again
+                exe = None
+        if exe is None:
+            fresh = _without_jax_cache()
+            if fresh is None:  # another JAX: no way to compile afresh
+                self.plain.add(key)
+                return None
+            with fresh:
+                exe = self.jitted.lower(*args).compile()
+            try:
+                blob = pickle.dumps(serialize_executable.serialize(exe))
+            except Exception:  # not serializable (a closed-over constant, a callback)
+                self.plain.add(key)
+                return None
+            os.makedirs(root, exist_ok=True)
+            tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+            with open(tmp, "wb") as fh:
+                fh.write(blob)
+            os.replace(tmp, path)
+        self.loaded[key] = exe
+        return exe
+
+    def lower(self, *args, **kwargs):
+        return self.jitted.lower(*args, **kwargs)
+
+    def clear_cache(self):
+        """Forget the programs of this process (the files stay) and jit's own cache."""
+        self.loaded.clear()
+        self.plain.clear()
+        self.jitted.clear_cache()
+
+
+def jit(fun: Callable | None = None, *, static_argnums: Sequence[int] = ()):
+    """jax.jit(fun, static_argnums=...) whose executables are kept on disk while JAX has a
+    compilation cache directory (module docstring). Usable as a decorator."""
+    if fun is None:
+        return functools.partial(jit, static_argnums=static_argnums)
+    if isinstance(static_argnums, int):
+        static_argnums = (static_argnums,)
+    return _Program(fun, static_argnums)

@@ -17,6 +17,7 @@ dataclass is built, before anything compiles.
 
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -529,7 +530,14 @@ def _jlearn_imports(root: str, rel: str) -> list:
 def code_files(kind: str, arm: str | None = None) -> list:
     """The files of jlearn that determine experiment `kind`'s numbers: its module, what it
     imports of jlearn (transitively, results I/O and reports left out), and, where the arm
-    module is among them, the MJCF model of `arm` (every packaged model for None)."""
+    module is among them, the MJCF model of `arm` (every packaged model for None). The
+    import graph is read once per process (parsing it cost 0.2-0.3 s a job); code_hash
+    reads the files' contents at each call."""
+    return list(_code_files(kind, arm))
+
+
+@functools.lru_cache(maxsize=None)
+def _code_files(kind: str, arm: str | None) -> tuple:
     root = os.path.dirname(os.path.abspath(__file__))
     if kind not in _ENTRY:
         raise ValueError(f"experiment {kind!r}: no entry module (known: {sorted(_ENTRY)})")
@@ -544,7 +552,7 @@ def code_files(kind: str, arm: str | None = None) -> list:
         models = os.path.join(root, "models")
         seen |= {os.path.join("models", f) for f in os.listdir(models)
                  if f.endswith(".xml") and (arm is None or f == f"{arm}.xml")}
-    return sorted(seen)
+    return tuple(sorted(seen))
 
 
 def code_hash(kind: str, arm: str | None = None) -> str:

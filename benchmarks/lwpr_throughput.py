@@ -13,6 +13,10 @@ best time of each is kept. Parts:
     trained state, on the same core.
 (b) --batches B1,B2,...: B copies of the trained cross model, each on its
     own stream, in one jitted vmap(fit) (for a GPU; not pinned).
+(f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (GPU
+    only: Pallas Triton), for each --fused BLOCKxSLOTS (default: its own
+    choice); also the largest field difference from part b's models
+    (float32 rounding) and whether every model has the same RFs.
 
 Also prints the bytes per model of each state and the instruction count of
 each compiled program (which, unlike a time on a shared machine, does not
@@ -58,8 +62,12 @@ def parse():
                         "or none (this tree alone)")
     p.add_argument("--parts", default="a,r", help="comma list of a (single), r (reach), b (batches)")
     p.add_argument("--batches", default="", help="comma list of B for part b")
-    p.add_argument("--steps", type=int, default=1000, help="updates per model in part b")
+    p.add_argument("--steps", type=int, default=1000, help="updates per model in parts b, f")
+    p.add_argument("--fused", default="auto",
+                   help="comma list of BLOCKxSLOTS or auto (fused.fit's defaults) for part f")
     p.add_argument("--epochs", type=int, default=20, help="epochs of the 500-point set")
+    p.add_argument("--interpret", action="store_true",
+                   help="part f interpreted (any backend: a check of the kernel, not a timing)")
     p.add_argument("--rounds", type=int, default=3, help="old/new alternations (best kept)")
     p.add_argument("--repeat", type=int, default=3, help="timed calls per worker (best kept)")
     p.add_argument("--cores", default="1", choices=["1", "all"], help="pin parts a, r to core 0")
@@ -126,7 +134,37 @@ def worker(args, src, part):
         counts and fusions mean the same program up to small changes)."""
         return sum(" = " in line for line in f.lower(*a).compile().as_text().splitlines())
 
-    if part in ("a", "b"):
+    if part == "f":
+        from jlearn.lwpr import fused
+
+        cfg, fit = config(CROSS)
+        Xs, Ys = stream("cross_2d")
+        st = jax.jit(fit)(lwpr.init(cfg), Xs, Ys)
+        nrf = "/".join(map(str, np.asarray(lwpr.num_rfs(st))))
+        runb = jax.jit(jax.vmap(fit))
+        combos = [None if c == "auto" else tuple(int(v) for v in c.split("x"))
+                  for c in args.fused.split(",")]
+        for B in [int(b) for b in args.batches.split(",") if b]:
+            keys = jax.random.split(jax.random.PRNGKey(1), B)
+            X, Y = jax.jit(jax.vmap(lambda k: ds.cross_2d(k, args.steps)))(keys)
+            sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
+            ref = runb(sb, X, Y)
+            for c in combos:
+                kw = {} if c is None else dict(block=c[0], slots=c[1])
+                kw["interpret"] = args.interpret
+                runf = jax.jit(jax.vmap(lambda s, X, Y, kw=kw: fused.fit(cfg, s, X, Y, **kw)))
+                dt = best(runf, sb, X, Y)
+                got = runf(sb, X, Y)
+                diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                           zip(jax.tree_util.tree_leaves(ref.rfs), jax.tree_util.tree_leaves(got.rfs))
+                           if jnp.issubdtype(a.dtype, jnp.floating))
+                same = bool(jnp.all(ref.rfs.active == got.rfs.active))
+                label = "auto" if c is None else f"block {c[0]}, slots {c[1]}"
+                emit(task="cross", part=f"f: vmap(fused.fit), trained start, {label}", B=B,
+                     T=args.steps, rfs=nrf, time=dt, bytes=nbytes(st),
+                     hlo=f"max diff {diff:.1e}, same RFs {'yes' if same else 'NO'}")
+            del X, Y, sb, ref
+    elif part in ("a", "b"):
         cfg, fit = config(CROSS)
         Xs, Ys = stream("cross_2d")
         run = jax.jit(fit)
@@ -185,9 +223,11 @@ def old_source(rev):
 def run_worker(args, src, part):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", src, part,
            "--epochs", str(args.epochs), "--repeat", str(args.repeat),
-           "--steps", str(args.steps), "--batches", args.batches]
+           "--steps", str(args.steps), "--batches", args.batches, "--fused", args.fused]
     if args.x64:
         cmd.append("--x64")
+    if args.interpret:
+        cmd.append("--interpret")
     env = dict(os.environ)
     if part in ("a", "r") and args.cores == "1":
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
@@ -221,6 +261,8 @@ def main():
     for _ in range(args.rounds):
         for label, src in trees + [(new_label, ROOT)]:
             for part in parts:
+                if part == "f" and label != new_label:
+                    continue  # the fused kernel is of this tree only
                 for row in run_worker(args, src, part):
                     key = (row["task"], row["part"], row["B"], label)
                     if key not in best or row["time"] < best[key]["time"]:
@@ -228,7 +270,7 @@ def main():
                     print(label, row, flush=True)
     import jax  # only for the platform of the table
 
-    plat = jax.devices()[0].platform if "b" in parts else "cpu"
+    plat = jax.devices()[0].platform if {"b", "f"} & set(parts) else "cpu"
     cmd = " ".join(shlex.quote(a) for a in [os.path.basename(sys.executable)] + sys.argv)
     lines = [
         "# LWPR update throughput (benchmarks/lwpr_throughput.py)",
@@ -238,18 +280,21 @@ def main():
         f"({'taskset -c 0, one XLA thread' if args.cores == '1' else 'not pinned'}); "
         f"{'float64' if args.x64 else 'float32'}; best of {args.rounds} old/new alternations "
         f"x {args.repeat} calls",
+        *([f"- device: {jax.devices()[0].device_kind}"] if plat != "cpu" else []),
         f"- jax {jax.__version__}, Python {platform.python_version()}, date "
         f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         "",
         "| task | part | code | models B | updates per model | RFs per output | time (s) "
-        "| aggregate updates/s | state bytes per model | compiled HLO instructions |",
+        "| aggregate updates/s | state bytes per model | compiled HLO instructions "
+        "(part f: against part b) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for key in sorted(best, key=lambda k: (k[0], k[1], k[2], k[3])):
         r = best[key]
         ups = r["B"] * r["T"] / r["time"]
+        hlo = f"{r['hlo']:,}" if isinstance(r["hlo"], int) else r["hlo"]
         lines.append(f"| {r['task']} | {r['part']} | {r['code']} | {r['B']} | {r['T']} | "
-                     f"{r['rfs']} | {r['time']:.3f} | {ups:,.0f} | {r['bytes']:,} | {r['hlo']:,} |")
+                     f"{r['rfs']} | {r['time']:.3f} | {ups:,.0f} | {r['bytes']:,} | {hlo} |")
     text = "\n".join(lines) + "\n"
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"lwpr_throughput_{plat}.md")

@@ -10,7 +10,7 @@ export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 run() { local limit=$1; shift; echo "+ $*"; timeout "$limit" "$@" || echo "exit $? (limit ${limit}s): $*"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 for p in $parts; do case $p in
-  lwpr)  run 300 python benchmarks/lwpr_throughput.py --parts b --batches 1,64,1024,8192,32768 --steps 1000 --out "$out" ;;
+  lwpr)  run 400 python benchmarks/lwpr_throughput.py --old none --parts b,f --batches 1,64,1024,8192,32768 --steps 1000 --out "$out" ;;
   profile) run 120 python benchmarks/lwpr_profile.py --task cross --batches 1,8192,32768 --out "$out"
            run 60 python benchmarks/lwpr_profile.py --task map3 --batches 8192 --append --out "$out" ;;
   gist)  run 60 python benchmarks/gist_speed.py --batches 1 64 1024 --filter-chunks 1 32 --modes vmap --out "$out" ;;

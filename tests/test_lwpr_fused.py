@@ -1,0 +1,165 @@
+"""The fused fit kernel (jlearn.lwpr.fused) against lwpr.fit, interpreted on the CPU.
+
+lwpr.fit matches the float64 reference library (test_lwpr.py); here the fused
+kernel, run interpreted in float64, must give lwpr.fit's state field for field:
+the same RFs in the same slots, the same counters, floats equal to rounding.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jlearn import datasets as ds
+from jlearn import lwpr
+from jlearn.lwpr import fused
+
+CROSS = dict(n_in=2, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=True,
+             meta_rate=250.0)
+# Pruning under the bisquare kernel with the diagonal metric (doc, step 4).
+PRUNE = dict(n_in=2, init_D=20.0, init_alpha=250.0, w_gen=0.2, diag_only=True, meta=True,
+             kernel="bisquare", w_prune=0.5)
+# Three outputs with normalisation.
+MAP3 = dict(n_in=2, n_out=3, init_D=100.0, init_alpha=50.0, diag_only=True,
+            norm_in=(2.0, 0.5), norm_out=(2.0, 2.0, 1.0))
+# A wide RF on anisotropic inputs: PLS adds projections, max_proj = 2 refuses the third.
+PROJ = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False, max_proj=2)
+
+fit_j = jax.jit(lwpr.fit, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4, 5))
+def fused_j(cfg, state, X, Y, block=8, slots=None):
+    return fused.fit(cfg, state, X, Y, block=block, slots=slots, interpret=True)
+
+
+def _stream(kind, rng, n):
+    if kind == "map3":
+        X, Y = ds.map_2d_3d(rng, n)
+        return X * np.array([2.0, 0.5]), Y
+    if kind == "proj":
+        X = rng.uniform(-1, 1, (n, 4)) * np.array([1.0, 0.5, 0.25, 0.1])
+        return X, (X.sum(axis=1) + 0.001 * rng.standard_normal(n))[:, None]
+    return ds.cross_2d(rng, n)
+
+
+def assert_same_state(got, want, tol=1e-10):
+    """got equals want: bool/int fields and counters exactly, floats to tol
+    (normwise relative, per field)."""
+    for name, a, b in zip(lwpr.RFState._fields, got.rfs, want.rfs):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape, name
+        if a.dtype.kind in "bi":
+            np.testing.assert_array_equal(a, b, err_msg=name)
+        elif b.size:
+            scale = max(float(np.max(np.abs(b))), 1e-300)
+            assert float(np.max(np.abs(a - b))) / scale < tol, name
+    for a, b in zip(got.counters, want.counters):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("kind, kw, n, max_rfs", [
+    ("cross", CROSS, 300, 12),
+    pytest.param("cross", PRUNE, 300, 24, marks=pytest.mark.slow),
+    pytest.param("map3", MAP3, 300, 16, marks=pytest.mark.slow),
+    pytest.param("proj", PROJ, 800, 8, marks=pytest.mark.slow),
+])
+def test_fused_fit_equals_fit(kind, kw, n, max_rfs):
+    """From an empty model over a stream that adds RFs (and, per config,
+    prunes, overflows the slots or refuses projections), then on from the
+    trained state."""
+    cfg = lwpr.LWPRConfig(max_rfs=max_rfs, **kw)
+    rng = np.random.default_rng(7)
+    X, Y = map(jnp.asarray, _stream(kind, rng, n))
+    want = fit_j(cfg, lwpr.init(cfg), X, Y)
+    got = fused_j(cfg, lwpr.init(cfg), X, Y)
+    assert_same_state(got, want)
+    X2, Y2 = map(jnp.asarray, _stream(kind, rng, n))
+    want = fit_j(cfg, want, X2, Y2)
+    assert_same_state(fused_j(cfg, got, X2, Y2), want)
+    if kw is PRUNE:
+        assert int(want.n_pruned[0]) > 0
+    if kw is PROJ:
+        assert int(jnp.max(jnp.where(want.rfs.active, want.rfs.n_reg, 0))) == 2
+        assert int(want.n_proj_overflow[0]) > 0
+    if kw is CROSS:
+        assert int(want.n_overflow[0]) > 0  # 12 slots are too few: overflow counted
+
+
+def _small():
+    return lwpr.LWPRConfig(max_rfs=10, **CROSS)
+
+
+@functools.lru_cache(maxsize=None)
+def _batch():
+    """Four models on streams of their own, and their separate fits."""
+    cfg = _small()
+    rng = np.random.default_rng(3)
+    streams = [_stream("cross", rng, 80) for _ in range(4)]
+    X = jnp.asarray(np.stack([s[0] for s in streams]))
+    Y = jnp.asarray(np.stack([s[1] for s in streams]))
+    st0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (4,) + a.shape), lwpr.init(cfg))
+    want = jax.vmap(lambda s, x, y: fit_j(cfg, s, x, y))(st0, X, Y)
+    return cfg, st0, X, Y, want
+
+
+@pytest.mark.parametrize("slots", [1, pytest.param(4, marks=pytest.mark.slow)])
+def test_vmap_is_one_call_equal_to_separate_fits(slots):
+    """A batch equals each model's own fit, its slots visited 1 or 4 at a
+    time (10 slots: the last visit padded)."""
+    cfg, st0, X, Y, want = _batch()
+    got = jax.jit(jax.vmap(lambda s, x, y: fused.fit(
+        cfg, s, x, y, block=4, slots=slots, interpret=True)))(st0, X, Y)
+    assert_same_state(got, want)
+
+
+@pytest.mark.slow
+def test_nested_vmap_is_one_call():
+    cfg, st0, X, Y, want = _batch()
+    split = lambda a: a.reshape((2, 2) + a.shape[1:])  # noqa: E731
+    nested = jax.jit(jax.vmap(jax.vmap(lambda s, x, y: fused.fit(
+        cfg, s, x, y, block=4, interpret=True))))(*jax.tree_util.tree_map(split, (st0, X, Y)))
+    assert_same_state(jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), nested),
+                      want)
+
+
+@pytest.mark.slow
+def test_skipped_samples_count_and_change_nothing():
+    cfg = _small()
+    X, Y = map(np.array, _stream("cross", np.random.default_rng(5), 60))
+    X[10, 0] = np.nan
+    Y[20, 0] = 1e100
+    X, Y = jnp.asarray(X), jnp.asarray(Y)
+    want = fit_j(cfg, lwpr.init(cfg), X, Y)
+    got = fused_j(cfg, lwpr.init(cfg), X, Y)
+    assert int(got.n_skipped) == 2 and int(got.n_updates) == 58
+    assert_same_state(got, want)
+
+
+def test_bad_arguments_named_before_compile():
+    cfg = _small()
+    st = lwpr.init(cfg)
+    X, Y = jnp.zeros((5, 2)), jnp.zeros((5, 1))
+    with pytest.raises(ValueError, match="block=12"):
+        fused.fit(cfg, st, X, Y, block=12, interpret=True)
+    with pytest.raises(ValueError, match="slots=3"):
+        fused.fit(cfg, st, X, Y, slots=3, interpret=True)
+    with pytest.raises(ValueError, match="interpret=True"):
+        fused.fit(cfg, st, X, Y)  # the CPU: only interpreted
+    with pytest.raises(ValueError, match=r"X has shape \(2, 5\)"):
+        fused.fit(cfg, st, X.T, Y, interpret=True)
+    other = lwpr.LWPRConfig(max_rfs=10, **dict(CROSS, w_gen=0.3))
+    with pytest.raises(ValueError):
+        fused.fit(other, st, X, Y, interpret=True)
+    wide = lwpr.LWPRConfig(n_in=9, max_rfs=4)
+    with pytest.raises(ValueError, match="n_in=9"):
+        fused.fit(wide, lwpr.init(wide), jnp.zeros((5, 9)), Y, interpret=True)
+
+
+def test_auto_slots():
+    assert [fused.auto_slots(n) for n in (1, 1024, 8192, 16384, 32768, 10 ** 6)] == [
+        4, 4, 4, 2, 1, 1]

@@ -28,7 +28,6 @@ import operator
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 from jax.extend import core as jcore
 
 
@@ -97,7 +96,7 @@ reduce_precision stop_gradient
 _FOLDS = {
     "reduce_sum": operator.add,
     "reduce_prod": operator.mul,
-    "reduce_max": None,  # lax.max / np.maximum per element kind, below
+    "reduce_max": None,  # jnp.maximum or np.maximum per element kind (_combine)
     "reduce_min": None,
     "reduce_and": operator.and_,
     "reduce_or": operator.or_,

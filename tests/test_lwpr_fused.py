@@ -163,3 +163,22 @@ def test_bad_arguments_named_before_compile():
 def test_auto_slots():
     assert [fused.auto_slots(n) for n in (1, 1024, 8192, 16384, 32768, 10 ** 6)] == [
         4, 4, 4, 2, 1, 1]
+
+
+@pytest.mark.skipif(jax.default_backend() != "gpu", reason="the compiled (Triton) kernel needs a GPU")
+@pytest.mark.parametrize("kind, kw, max_rfs", [("cross", CROSS, 24), ("cross", PRUNE, 24),
+                                               ("map3", MAP3, 16), ("proj", PROJ, 8)])
+def test_compiled_kernel_equals_fit_on_gpu(kind, kw, max_rfs):
+    """The Triton kernel in float32, 64 models of 400 samples each from empty:
+    the same RFs in the same slots, counters equal, floats to float32 rounding."""
+    with jax.enable_x64(False):
+        cfg = lwpr.LWPRConfig(max_rfs=max_rfs, **kw)
+        rng = np.random.default_rng(1)
+        streams = [_stream(kind, rng, 400) for _ in range(64)]
+        X = jnp.asarray(np.stack([s[0] for s in streams]), jnp.float32)
+        Y = jnp.asarray(np.stack([s[1] for s in streams]), jnp.float32)
+        st0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (64,) + a.shape),
+                                     lwpr.init(cfg))
+        want = jax.jit(jax.vmap(lambda s, x, y: lwpr.fit(cfg, s, x, y)))(st0, X, Y)
+        got = jax.jit(jax.vmap(lambda s, x, y: fused.fit(cfg, s, x, y)))(st0, X, Y)
+        assert_same_state(got, want, tol=1e-5)

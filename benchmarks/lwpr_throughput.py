@@ -134,20 +134,29 @@ def worker(args, src, part):
         counts and fusions mean the same program up to small changes)."""
         return sum(" = " in line for line in f.lower(*a).compile().as_text().splitlines())
 
-    if part == "f":
-        from jlearn.lwpr import fused
-
+    def trained_cross():
+        """The cross config, its fit, and a model trained on the 20-epoch stream."""
         cfg, fit = config(CROSS)
         Xs, Ys = stream("cross_2d")
-        st = jax.jit(fit)(lwpr.init(cfg), Xs, Ys)
-        nrf = "/".join(map(str, np.asarray(lwpr.num_rfs(st))))
-        runb = jax.jit(jax.vmap(fit))
-        combos = [None if c == "auto" else tuple(int(v) for v in c.split("x"))
-                  for c in args.fused.split(",")]
+        run = jax.jit(fit)
+        st = run(lwpr.init(cfg), Xs, Ys)
+        return cfg, fit, run, st, "/".join(map(str, np.asarray(lwpr.num_rfs(st)))), Xs, Ys
+
+    def batches(st):
+        """(B, streams X, Y, B copies of st) for each B of --batches."""
         for B in [int(b) for b in args.batches.split(",") if b]:
             keys = jax.random.split(jax.random.PRNGKey(1), B)
             X, Y = jax.jit(jax.vmap(lambda k: ds.cross_2d(k, args.steps)))(keys)
-            sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
+            yield B, X, Y, jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
+
+    if part == "f":
+        from jlearn.lwpr import fused
+
+        cfg, fit, _, st, nrf, _, _ = trained_cross()
+        runb = jax.jit(jax.vmap(fit))
+        combos = [None if c == "auto" else tuple(int(v) for v in c.split("x"))
+                  for c in args.fused.split(",")]
+        for B, X, Y, sb in batches(st):
             ref = runb(sb, X, Y)
             for c in combos:
                 kw = {} if c is None else dict(block=c[0], slots=c[1])
@@ -164,26 +173,19 @@ def worker(args, src, part):
                      T=args.steps, rfs=nrf, time=dt, bytes=nbytes(st),
                      hlo=f"max diff {diff:.1e}, same RFs {'yes' if same else 'NO'}")
             del X, Y, sb, ref
-    elif part in ("a", "b"):
-        cfg, fit = config(CROSS)
-        Xs, Ys = stream("cross_2d")
-        run = jax.jit(fit)
-        st = run(lwpr.init(cfg), Xs, Ys)
-        nrf = "/".join(map(str, np.asarray(lwpr.num_rfs(st))))
-        if part == "a":
-            dt = best(run, st, Xs, Ys)
-            emit(task="cross", part="a: one model, lax.scan, trained", B=1, T=int(Xs.shape[0]),
-                 rfs=nrf, time=dt, bytes=nbytes(st), hlo=instructions(run, st, Xs, Ys))
-        else:
-            runb = jax.jit(jax.vmap(fit))
-            for B in [int(b) for b in args.batches.split(",") if b]:
-                keys = jax.random.split(jax.random.PRNGKey(1), B)
-                X, Y = jax.jit(jax.vmap(lambda k: ds.cross_2d(k, args.steps)))(keys)
-                sb = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
-                dt = best(runb, sb, X, Y)
-                emit(task="cross", part="b: vmap(fit), trained start", B=B, T=args.steps,
-                     rfs=nrf, time=dt, bytes=nbytes(st), hlo=instructions(runb, sb, X, Y))
-                del X, Y, sb
+    elif part == "a":
+        _, _, run, st, nrf, Xs, Ys = trained_cross()
+        dt = best(run, st, Xs, Ys)
+        emit(task="cross", part="a: one model, lax.scan, trained", B=1, T=int(Xs.shape[0]),
+             rfs=nrf, time=dt, bytes=nbytes(st), hlo=instructions(run, st, Xs, Ys))
+    elif part == "b":
+        _, fit, _, st, nrf, _, _ = trained_cross()
+        runb = jax.jit(jax.vmap(fit))
+        for B, X, Y, sb in batches(st):
+            dt = best(runb, sb, X, Y)
+            emit(task="cross", part="b: vmap(fit), trained start", B=B, T=args.steps,
+                 rfs=nrf, time=dt, bytes=nbytes(st), hlo=instructions(runb, sb, X, Y))
+            del X, Y, sb
     elif part == "r":
         cfg, fit = config(REACH, learn_chunk=0)
         Xs, Ys = stream("map_2d_3d", scale=7.5)

@@ -48,6 +48,12 @@ FIRST = ("c", "D")  # the activation's fields lead each slot's row
 ROW_ALIGN = 8  # float rows padded to whole 32-byte sectors (float32)
 
 
+@functools.lru_cache(maxsize=None)
+def layout(cfg: LWPRConfig, dt_name: str) -> "Layout":
+    """The Layout of cfg's slots in float dtype dt_name (one per config)."""
+    return Layout(cfg, np.dtype(dt_name))
+
+
 class Layout:
     """Where each float component of a slot lies in its row of the float
     store: c and D first (the activation reads them for every slot), the
@@ -89,8 +95,8 @@ def _rule_fns(cfg: LWPRConfig, dt_name: str):
     is traced on: activation and learn for one RF (a leading axis of 1, as
     the rule takes RFs), new_rf and prune_first for one slot."""
     dt = np.dtype(dt_name)
+    blank = layout(cfg, dt_name).blank
     with jax.ensure_compile_time_eval():  # constants, also when called under a trace
-        blank = rule.blank_rf(cfg, dt)
         blank1 = jax.tree_util.tree_map(lambda a: a[None], blank)
     rf1 = jax.tree_util.tree_map(lambda a: _spec(a, (1,)), blank)
     rf0 = jax.tree_util.tree_map(_spec, blank)
@@ -119,10 +125,6 @@ def _rule_fns(cfg: LWPRConfig, dt_name: str):
     )
 
 
-def _field_dtype(name, dt):
-    return {"active": np.bool_, "trustworthy": np.bool_, "n_reg": np.int32}.get(name, dt)
-
-
 # --------------------------------------------------------------------------
 # The kernel
 # --------------------------------------------------------------------------
@@ -138,7 +140,7 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
     rounds). Then step 4."""
     fns = _rule_fns(cfg, dt_name)
     dt = np.dtype(dt_name)
-    lay = Layout(cfg, dt)
+    lay = layout(cfg, dt_name)
     K, n = cfg.max_rfs, cfg.n_in
     J = -(-K // S)  # visits per row
     load, store = plt.load, plt.store
@@ -185,7 +187,7 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
                 for idx in np.ndindex(arr.shape):
                     if old is not None and arr[idx] is getattr(old, name)[idx]:
                         continue  # the rule left it unchanged
-                    val = sc.lanes(arr[idx], mask.shape, _field_dtype(name, dt))
+                    val = sc.lanes(arr[idx], mask.shape, getattr(lay.blank, name).dtype)
                     comp = idx[1:] if old is not None else idx
                     if name == "active":
                         store(act_ref.at[k, lanes], val.astype(jnp.int32), mask=mask)
@@ -348,7 +350,7 @@ def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters
     okl = pad(jnp.broadcast_to(ok.T[..., None], (T, B, O)).reshape(T, B * O).astype(jnp.int32))
     if slots is None:
         slots = auto_slots(L)
-    lay = Layout(cfg, np.dtype(dt))
+    lay = layout(cfg, np.dtype(dt).name)
     K = cfg.max_rfs
     KP = -(-K // slots) * slots
     fl, act, ints = _to_lanes(lay, rfs, L, KP)

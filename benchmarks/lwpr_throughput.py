@@ -11,6 +11,10 @@ best time of each is kept. Parts:
 (r) reach: the reach model (n_in 2, n_out 3, diag_only, max_rfs 128,
     computing every slot: learn_chunk 0) learning in `lax.scan` from a
     trained state, on the same core.
+(c) the models of parts a and r learning the same streams through the fused
+    kernel, `lwpr.fused.fit` (on a CPU its C++ kernel), on the same core;
+    also the largest field difference from lax.scan's models and whether
+    they have the same RFs.
 (b) --batches B1,B2,...: B copies of the trained cross model, each on its
     own stream, in one jitted vmap(fit) (for a GPU; not pinned).
 (f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (GPU
@@ -60,7 +64,9 @@ def parse():
     p.add_argument("--old", default="a1891a9",
                    help="the commit to compare against, a folder holding its jlearn/ package, "
                         "or none (this tree alone)")
-    p.add_argument("--parts", default="a,r", help="comma list of a (single), r (reach), b (batches)")
+    p.add_argument("--parts", default="a,r,c",
+                   help="comma list of a (single), r (reach), c (fused single), b (batches), "
+                        "f (fused batches)")
     p.add_argument("--batches", default="", help="comma list of B for part b")
     p.add_argument("--steps", type=int, default=1000, help="updates per model in parts b, f")
     p.add_argument("--fused", default="auto",
@@ -149,7 +155,34 @@ def worker(args, src, part):
             X, Y = jax.jit(jax.vmap(lambda k: ds.cross_2d(k, args.steps)))(keys)
             yield B, X, Y, jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), st)
 
-    if part == "f":
+    def compare(ref, got):
+        """The largest float difference between two states' slots, and whether
+        they hold the same RFs."""
+        diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                   zip(jax.tree_util.tree_leaves(ref.rfs), jax.tree_util.tree_leaves(got.rfs))
+                   if jnp.issubdtype(a.dtype, jnp.floating))
+        same = bool(jnp.all(ref.rfs.active == got.rfs.active))
+        return f"max diff {diff:.1e}, same RFs {'yes' if same else 'NO'}"
+
+    def reach_model():
+        cfg, fit = config(REACH, learn_chunk=0)
+        Xs, Ys = stream("map_2d_3d", scale=7.5)
+        run = jax.jit(fit)
+        st = run(lwpr.init(cfg), Xs, Ys)
+        return cfg, run, st, "/".join(map(str, np.asarray(lwpr.num_rfs(st)))), Xs, Ys
+
+    if part == "c":
+        from jlearn.lwpr import fused
+
+        cfg, _, run, st, nrf, Xs, Ys = trained_cross()
+        for task, cfg, run, st, nrf, Xs, Ys in (("cross", cfg, run, st, nrf, Xs, Ys),
+                                                 ("reach model", *reach_model())):
+            runf = jax.jit(lambda s, X, Y, cfg=cfg: fused.fit(cfg, s, X, Y))
+            dt = best(runf, st, Xs, Ys)
+            emit(task=task, part="c: one model, fused.fit, trained", B=1, T=int(Xs.shape[0]),
+                 rfs=nrf, time=dt, bytes=nbytes(st),
+                 hlo=compare(run(st, Xs, Ys), runf(st, Xs, Ys)))
+    elif part == "f":
         from jlearn.lwpr import fused
 
         cfg, fit, _, st, nrf, _, _ = trained_cross()
@@ -163,15 +196,10 @@ def worker(args, src, part):
                 kw["interpret"] = args.interpret
                 runf = jax.jit(jax.vmap(lambda s, X, Y, kw=kw: fused.fit(cfg, s, X, Y, **kw)))
                 dt = best(runf, sb, X, Y)
-                got = runf(sb, X, Y)
-                diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in
-                           zip(jax.tree_util.tree_leaves(ref.rfs), jax.tree_util.tree_leaves(got.rfs))
-                           if jnp.issubdtype(a.dtype, jnp.floating))
-                same = bool(jnp.all(ref.rfs.active == got.rfs.active))
                 label = "auto" if c is None else f"block {c[0]}, slots {c[1]}"
                 emit(task="cross", part=f"f: vmap(fused.fit), trained start, {label}", B=B,
                      T=args.steps, rfs=nrf, time=dt, bytes=nbytes(st),
-                     hlo=f"max diff {diff:.1e}, same RFs {'yes' if same else 'NO'}")
+                     hlo=compare(ref, runf(sb, X, Y)))
             del X, Y, sb, ref
     elif part == "a":
         _, _, run, st, nrf, Xs, Ys = trained_cross()
@@ -187,11 +215,7 @@ def worker(args, src, part):
                  rfs=nrf, time=dt, bytes=nbytes(st), hlo=instructions(runb, sb, X, Y))
             del X, Y, sb
     elif part == "r":
-        cfg, fit = config(REACH, learn_chunk=0)
-        Xs, Ys = stream("map_2d_3d", scale=7.5)
-        run = jax.jit(fit)
-        st = run(lwpr.init(cfg), Xs, Ys)
-        nrf = "/".join(map(str, np.asarray(lwpr.num_rfs(st))))
+        _, run, st, nrf, Xs, Ys = reach_model()
         dt = best(run, st, Xs, Ys)
         emit(task="reach model", part="r: one model, lax.scan, learn_chunk 0, trained", B=1,
              T=int(Xs.shape[0]), rfs=nrf, time=dt, bytes=nbytes(st),
@@ -231,7 +255,7 @@ def run_worker(args, src, part):
     if args.interpret:
         cmd.append("--interpret")
     env = dict(os.environ)
-    if part in ("a", "r") and args.cores == "1":
+    if part in ("a", "r", "c") and args.cores == "1":
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
         env["JAX_PLATFORMS"] = env.get("JAX_PLATFORMS", "cpu")
         if shutil.which("taskset"):
@@ -263,8 +287,8 @@ def main():
     for _ in range(args.rounds):
         for label, src in trees + [(new_label, ROOT)]:
             for part in parts:
-                if part == "f" and label != new_label:
-                    continue  # the fused kernel is of this tree only
+                if part in ("c", "f") and label != new_label:
+                    continue  # the fused kernels are of this tree only
                 for row in run_worker(args, src, part):
                     key = (row["task"], row["part"], row["B"], label)
                     if key not in best or row["time"] < best[key]["time"]:
@@ -278,7 +302,7 @@ def main():
         "# LWPR update throughput (benchmarks/lwpr_throughput.py)",
         "",
         f"- command: `{cmd}`",
-        f"- machine: {cpu_model()}, {os.cpu_count()} cores; parts a and r pinned to one core "
+        f"- machine: {cpu_model()}, {os.cpu_count()} cores; parts a, r, c pinned to one core "
         f"({'taskset -c 0, one XLA thread' if args.cores == '1' else 'not pinned'}); "
         f"{'float64' if args.x64 else 'float32'}; best of {args.rounds} old/new alternations "
         f"x {args.repeat} calls",
@@ -288,7 +312,7 @@ def main():
         "",
         "| task | part | code | models B | updates per model | RFs per output | time (s) "
         "| aggregate updates/s | state bytes per model | compiled HLO instructions "
-        "(part f: against part b) |",
+        "(parts c, f: against lax.scan's models) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for key in sorted(best, key=lambda k: (k[0], k[1], k[2], k[3])):

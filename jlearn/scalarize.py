@@ -15,6 +15,9 @@ Constant elements are folded when traced; an element may also be a `Lazy`
 reads are never loaded, and an output equal to an input element is the
 same object and need not be stored).
 
+An element may also be a `Symbolic`: a value of another program being
+written (`jlearn.cgen`: C code), to which every operation on it is handed.
+
 Only the primitives of small elementwise code are handled (those of
 `jlearn.lwpr.rule` for axes up to `rule.SMALL`); another raises
 NotImplementedError naming it.
@@ -23,7 +26,6 @@ NotImplementedError naming it.
 from __future__ import annotations
 
 import functools
-import operator
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +46,19 @@ class Lazy:
         if self._value is None:
             self._value = self._fn()
         return self._value
+
+
+class Symbolic:
+    """An element that is a value of another program: `apply` writes the
+    operation there and returns its result (another element)."""
+
+    __slots__ = ()
+
+    def apply(self, prim, params, elems, in_dtypes, out_dtype):
+        raise NotImplementedError
+
+    def astype(self, dtype):
+        raise NotImplementedError
 
 
 def force(e):
@@ -94,12 +109,12 @@ reduce_precision stop_gradient
 """.split())
 
 _FOLDS = {
-    "reduce_sum": operator.add,
-    "reduce_prod": operator.mul,
-    "reduce_max": None,  # jnp.maximum or np.maximum per element kind (_combine)
-    "reduce_min": None,
-    "reduce_and": operator.and_,
-    "reduce_or": operator.or_,
+    "reduce_sum": jax.lax.add_p,
+    "reduce_prod": jax.lax.mul_p,
+    "reduce_max": jax.lax.max_p,
+    "reduce_min": jax.lax.min_p,
+    "reduce_and": jax.lax.and_p,
+    "reduce_or": jax.lax.or_p,
 }
 
 _CALLS = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr",
@@ -117,6 +132,9 @@ def _bind(prim, params, elems, in_dtypes, out_dtype):
         with jax.ensure_compile_time_eval():
             r = prim.bind(*(np.asarray(e, dt) for e, dt in zip(elems, in_dtypes)), **params)
         return np.asarray(r, out_dtype)[()]
+    for e in elems:
+        if isinstance(e, Symbolic):
+            return e.apply(prim, params, elems, in_dtypes, out_dtype)
     shape = jnp.broadcast_shapes(*(e.shape for e in elems if not is_const(e)))
     return prim.bind(*(lanes(e, shape, dt) for e, dt in zip(elems, in_dtypes)), **params)
 
@@ -129,13 +147,14 @@ def _elementwise(eqn, ins):
         eqn.primitive, eqn.params, [a[idx] for a in arrs], in_dtypes, out_aval.dtype))
 
 
-def _combine(name, a, b):
-    a, b = force(a), force(b)
-    if name in ("reduce_max", "reduce_min"):
-        if is_const(a) and is_const(b):
-            return (np.maximum if name == "reduce_max" else np.minimum)(a, b)
-        return (jnp.maximum if name == "reduce_max" else jnp.minimum)(a, b)
-    return _FOLDS[name](a, b)
+def _binary(prim, a, b, dtype, out_dtype=None):
+    """prim on two elements of one dtype."""
+    return _bind(prim, {}, [a, b], [dtype, dtype], dtype if out_dtype is None else out_dtype)
+
+
+def _select(pred, if_false, if_true, dtype):
+    return _bind(jax.lax.select_n_p, {}, [pred, if_false, if_true], [np.dtype(bool), dtype, dtype],
+                 dtype)
 
 
 def _reduce(eqn, x):
@@ -146,12 +165,13 @@ def _reduce(eqn, x):
     red = int(np.prod([x.shape[d] for d in axes], dtype=np.int64))
     flat = xt.reshape(out_shape + (red,))
     dt = eqn.outvars[0].aval.dtype
+    in_dt = eqn.invars[0].aval.dtype
 
     def fold(idx):
         row = flat[idx]
         acc = row[0]
         for e in row[1:]:
-            acc = _combine(name, acc, e)
+            acc = _binary(_FOLDS[name], acc, e, in_dt)
         acc = force(acc)
         return np.asarray(acc, dt)[()] if is_const(acc) else acc.astype(dt)
 
@@ -161,21 +181,18 @@ def _reduce(eqn, x):
 def _argmax(eqn, x):
     """First index of the max (argmax) or min (argmin) along one axis."""
     (axis,) = eqn.params["axes"]
-    dt = eqn.params["index_dtype"]
-    is_max = eqn.primitive.name == "argmax"
+    dt = np.dtype(eqn.params["index_dtype"])
+    x_dt = eqn.invars[0].aval.dtype
+    cmp = jax.lax.gt_p if eqn.primitive.name == "argmax" else jax.lax.lt_p
     xt = np.moveaxis(x, axis, -1)
 
     def pick(idx):
         row = [force(e) for e in xt[idx]]
         best, arg = row[0], np.asarray(0, dt)[()]
         for i, e in enumerate(row[1:], start=1):
-            better = (e > best) if is_max else (e < best)
-            if is_const(better):
-                if better:
-                    best, arg = e, np.asarray(i, dt)[()]
-                continue
-            best = jnp.where(better, e, best)
-            arg = jnp.where(better, jnp.asarray(i, dt), arg)
+            better = _binary(cmp, e, best, x_dt, np.dtype(bool))
+            best = _select(better, best, e, x_dt)
+            arg = _select(better, arg, np.asarray(i, dt)[()], dt)
         return arg
 
     return elements(xt.shape[:-1], pick)
@@ -183,6 +200,7 @@ def _argmax(eqn, x):
 
 def _cumulative(eqn, x):
     axis, rev = eqn.params["axis"], eqn.params.get("reverse", False)
+    dt = eqn.invars[0].aval.dtype
     xt = np.moveaxis(x, axis, -1)
     out = np.empty(xt.shape, object)
     for idx in np.ndindex(xt.shape[:-1]):
@@ -190,7 +208,7 @@ def _cumulative(eqn, x):
         acc = None
         for i in order:
             e = force(xt[idx + (i,)])
-            acc = e if acc is None else acc + e
+            acc = e if acc is None else _binary(jax.lax.add_p, acc, e, dt)
             out[idx + (i,)] = acc
     return np.moveaxis(out, -1, axis)
 

@@ -1,30 +1,36 @@
 """A fused `fit`: the whole stream learned in one kernel, one lane per submodel.
 
-`lwpr.fit` under vmap on a GPU runs the rule as XLA kernels, tens per sample,
-each reading and writing the batch's slots. Here one Pallas kernel (Triton
-on a GPU) learns the whole stream: every (model, output) submodel is a
-lane, a block's lanes run side by side (a thread each), and per sample
-- pass 1 visits every slot (S at a time, in threads of their own): its
-  activation (step 2), the running two most active and first free slot,
-  and a list of the slots that take part;
+`lwpr.fit` runs the rule as XLA operations, tens per sample, each reading
+and writing the slots (under vmap on a GPU, the batch's). Here one kernel
+learns the whole stream: every (model, output) submodel is a lane, and per
+sample
+- pass 1 visits every slot: its activation (step 2), the running two most
+  active and first free slot, and a list of the slots that take part;
 - pass 2 learns in the listed slots only (step 3, `rule.learn`);
 - step 4 adds an RF in the first free slot or prunes, as
   `engine._update_sub` does.
 The arithmetic is the rule's own: `rule.activation`, `rule.learn`,
 `rule.new_rf` and `rule.prune_first` are traced for one RF and evaluated
-element by element on lane vectors (`jlearn.scalarize`); only the
-bookkeeping (top two, first free slot, lists, counters) is written here.
+element by element; only the bookkeeping (top two, first free slot, lists,
+counters) is written here. Two kernels of this design:
+- on a GPU, Pallas (Triton): a block's lanes run side by side, a thread each
+  (and S slots of a lane in threads of their own in pass 1), the rule on
+  lane vectors (`jlearn.scalarize`);
+- on a CPU, C++ (`fused_cpu`: the rule written out as C++ statements by
+  `jlearn.cgen`, built once per config, called through XLA's FFI), the
+  lanes spread over XLA's CPU threads.
 
-Stores: each lane's slots are rows of floats (lanes, slots, row), c and D
+GPU stores: each lane's slots are rows of floats (lanes, slots, row), c and D
 first, so that a slot's components lie together (a learned slot is a few
 memory sectors); `active` is (slots, lanes), so that pass 1 reads it
 coalesced. Components are loaded where the rule first reads them and
 stored only where it changed them.
 
-Results equal `lwpr.fit`'s up to rounding (the same operations; XLA and
-Triton may contract or order them differently). Runs one model; batch with
-``jax.vmap`` (the batch becomes the kernel's lanes). On a backend other than
-GPU it runs only interpreted (``interpret=True``: a check, slow).
+Results equal `lwpr.fit`'s up to rounding (the same operations; XLA, Triton
+and the C++ compiler may contract or order them differently). Runs one
+model; batch with ``jax.vmap`` (the batch becomes the kernel's lanes). The
+Pallas kernel also runs interpreted (``interpret=True``, any backend: a
+check, slow).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 from jlearn import scalarize as sc
-from jlearn.lwpr import engine, rule
+from jlearn.lwpr import engine, fused_cpu, rule
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.engine import LWPRState
 from jlearn.lwpr.rule import RFState
@@ -331,17 +337,11 @@ def auto_slots(lanes: int) -> int:
     return min(4, 1 << (s.bit_length() - 1))
 
 
-def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters, X, Y):
-    """`fit` of B models (leading axis of every argument) in one kernel call."""
-    dt = rule.fdtype()
-    B, T = X.shape[:2]
-    O, n = cfg.n_out, cfg.n_in
-    X = jnp.asarray(X, dt)
-    Y = jnp.asarray(Y, dt)
-    norm_in, norm_out = engine._consts(cfg)
-    ok = jax.vmap(jax.vmap(engine.sample_ok))(X / norm_in, Y / norm_out)  # (B, T)
-    xn = jnp.where(ok[..., None], X, 0.0) / norm_in
-    yn = jnp.where(ok[..., None], Y, 0.0) / norm_out
+def _pallas(cfg: LWPRConfig, lay: Layout, block: int, slots, interpret: bool, rfs, xn, yn, ok):
+    """The Pallas kernel on B models' slots rfs and their normalised streams
+    xn (B, T, n), yn (B, T, O), ok (B, T). Returns (rfs, counts (3, B, O))."""
+    B, T = xn.shape[:2]
+    O, n, K = cfg.n_out, cfg.n_in, cfg.max_rfs
     L = -(-(B * O) // block) * block
     pad = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, L - B * O)])  # noqa: E731
     xl = jnp.broadcast_to(jnp.transpose(xn, (2, 1, 0))[..., None], (n, T, B, O))
@@ -350,8 +350,6 @@ def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters
     okl = pad(jnp.broadcast_to(ok.T[..., None], (T, B, O)).reshape(T, B * O).astype(jnp.int32))
     if slots is None:
         slots = auto_slots(L)
-    lay = layout(cfg, np.dtype(dt).name)
-    K = cfg.max_rfs
     KP = -(-K // slots) * slots
     fl, act, ints = _to_lanes(lay, rfs, L, KP)
 
@@ -364,7 +362,7 @@ def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters
     params = None if interpret else plt.CompilerParams(num_warps=max(1, block * slots // 32),
                                                        num_stages=1)
     fl, act, ints, cnt, _ = pl.pallas_call(
-        _kernel(cfg, np.dtype(dt).name, T, block, slots),
+        _kernel(cfg, np.dtype(xn.dtype).name, T, block, slots),
         out_shape=(jax.ShapeDtypeStruct(fl.shape, fl.dtype),
                    jax.ShapeDtypeStruct(act.shape, jnp.int32),
                    jax.ShapeDtypeStruct(ints.shape, jnp.int32),
@@ -379,8 +377,26 @@ def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters
         compiler_params=params,
         name="lwpr_fused_fit",
     )(xl, yl, okl, fl, act, ints)
-    rfs = _from_lanes(lay, fl, act, ints, B, O, K)
-    cnt = cnt[:, :B * O].reshape(3, B, O)
+    return _from_lanes(lay, fl, act, ints, B, O, K), cnt[:, :B * O].reshape(3, B, O)
+
+
+def _fit_many(cfg: LWPRConfig, kernel: str, block: int, slots, rfs, counters, X, Y):
+    """`fit` of B models (leading axis of every argument) in one kernel call:
+    kernel "cpu" (C++, `fused_cpu`), "gpu" (Pallas Triton) or "interpret"
+    (the Pallas kernel interpreted)."""
+    dt = rule.fdtype()
+    T = X.shape[1]
+    X = jnp.asarray(X, dt)
+    Y = jnp.asarray(Y, dt)
+    norm_in, norm_out = engine._consts(cfg)
+    ok = jax.vmap(jax.vmap(engine.sample_ok))(X / norm_in, Y / norm_out)  # (B, T)
+    xn = jnp.where(ok[..., None], X, 0.0) / norm_in
+    yn = jnp.where(ok[..., None], Y, 0.0) / norm_out
+    lay = layout(cfg, np.dtype(dt).name)
+    if kernel == "cpu":
+        rfs, cnt = fused_cpu.run(cfg, lay, rfs, xn, yn, ok)
+    else:
+        rfs, cnt = _pallas(cfg, lay, block, slots, kernel == "interpret", rfs, xn, yn, ok)
     n_ok = jnp.sum(ok.astype(jnp.int32), axis=1, dtype=jnp.int32)
     n_overflow, n_proj_overflow, n_pruned, n_skipped, n_updates = counters
     return rfs, (n_overflow + cnt[0], n_proj_overflow + cnt[1], n_pruned + cnt[2],
@@ -388,13 +404,13 @@ def _fit_many(cfg: LWPRConfig, block: int, slots, interpret: bool, rfs, counters
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(cfg: LWPRConfig, block: int, slots, interpret: bool):
+def _batched(cfg: LWPRConfig, kernel: str, block: int, slots):
     """`_fit_many` with a batching rule: a vmap folds its axis into the
     models' (a batch of batches is one kernel call)."""
 
     @jax.custom_batching.custom_vmap
     def run(rfs, counters, X, Y):
-        return _fit_many(cfg, block, slots, interpret, rfs, counters, X, Y)
+        return _fit_many(cfg, kernel, block, slots, rfs, counters, X, Y)
 
     @run.def_vmap
     def _nested(axis_size, in_batched, *args):
@@ -414,8 +430,10 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int 
     times outputs) per kernel program, a power of two; slots: how many of a
     lane's slots pass 1 visits side by side (a power of two; None:
     `auto_slots`); a program runs block * slots threads, at least a warp
-    (32) on a GPU. interpret: run the kernel interpreted (any backend; a
-    check); without it the backend must be a GPU."""
+    (32) on a GPU. interpret: run the Pallas kernel interpreted (any backend;
+    a check). On a CPU (without interpret) the kernel is C++ (`fused_cpu`,
+    built on first use; block and slots do not apply); other backends need
+    interpret."""
     from jlearn import lwpr
 
     lwpr._check_cfg("fused.fit", cfg)
@@ -431,17 +449,18 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int 
     if slots is not None and (isinstance(slots, bool) or not isinstance(
             slots, (int, np.integer)) or slots < 1 or (slots & (slots - 1))):
         raise ValueError(f"lwpr.fused.fit: slots={slots!r} must be a power of two")
-    if not interpret:
-        if jax.default_backend() != "gpu":
-            raise ValueError(
-                f"lwpr.fused.fit compiles for a GPU (Pallas Triton); the backend is "
-                f"{jax.default_backend()!r}: pass interpret=True to run it interpreted (slow)")
+    backend = jax.default_backend()
+    kernel = "interpret" if interpret else backend
+    if kernel not in ("cpu", "gpu", "interpret"):
+        raise ValueError(
+            f"lwpr.fused.fit compiles for a GPU (Pallas Triton) or a CPU (C++); the backend is "
+            f"{backend!r}: pass interpret=True to run the Pallas kernel interpreted (slow)")
+    if kernel == "gpu":
         if block * (slots or 1) < 32:
             raise ValueError(f"lwpr.fused.fit: block * slots = {block * (slots or 1)} must be "
                              f">= 32 on a GPU (a warp of threads)")
     lead = lambda a: jnp.asarray(a)[None]  # noqa: E731
-    rfs, counters = _batched(cfg, int(block), None if slots is None else int(slots),
-                             bool(interpret))(
+    rfs, counters = _batched(cfg, kernel, int(block), None if slots is None else int(slots))(
         jax.tree_util.tree_map(lead, state.rfs), tuple(map(lead, state.counters)),
         lead(X), lead(Y))
     first = lambda a: a[0]  # noqa: E731

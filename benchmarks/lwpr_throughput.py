@@ -12,9 +12,10 @@ best time of each is kept. Parts:
     computing every slot: learn_chunk 0) learning in `lax.scan` from a
     trained state, on the same core.
 (c) the models of parts a and r learning the same streams through the fused
-    kernel, `lwpr.fused.fit` (on a CPU its C++ kernel), on the same core;
-    also the largest field difference from lax.scan's models and whether
-    they have the same RFs.
+    kernel, `lwpr.fused.fit` (on a CPU its C++ kernel), on the same core: the
+    whole stream in one call, and in lax.scan a call per 100 samples; also
+    the largest field difference from lax.scan's models and whether they
+    have the same RFs.
 (b) --batches B1,B2,...: B copies of the trained cross model, each on its
     own stream, in one jitted vmap(fit) (for a GPU; not pinned).
 (f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (GPU
@@ -182,6 +183,15 @@ def worker(args, src, part):
             emit(task=task, part="c: one model, fused.fit, trained", B=1, T=int(Xs.shape[0]),
                  rfs=nrf, time=dt, bytes=nbytes(st),
                  hlo=compare(run(st, Xs, Ys), runf(st, Xs, Ys)))
+            # The same inside lax.scan, a call per 100 samples (learning interleaved with
+            # other work per chunk): the state's layout changes twice per call.
+            chunk = lambda a: a.reshape((-1, 100) + a.shape[1:])  # noqa: E731
+            runc = jax.jit(lambda s, X, Y, cfg=cfg: jax.lax.scan(
+                lambda s, xy: (fused.fit(cfg, s, *xy), None), s, (chunk(X), chunk(Y)))[0])
+            dt = best(runc, st, Xs, Ys)
+            emit(task=task, part="c: one model, lax.scan of fused.fit per 100 samples, trained",
+                 B=1, T=int(Xs.shape[0]), rfs=nrf, time=dt, bytes=nbytes(st),
+                 hlo=compare(run(st, Xs, Ys), runc(st, Xs, Ys)))
     elif part == "f":
         from jlearn.lwpr import fused
 

@@ -159,6 +159,19 @@ def test_skipped_samples_count_and_change_nothing(kernel):
     assert_same_state(got, want)
 
 
+@ON_CPU
+def test_cpu_kernel_in_scan_equals_one_call():
+    """Calls inside lax.scan, a chunk of the stream each, continue one
+    another: the state after them is that of one call over the stream."""
+    cfg = _small()
+    X, Y = map(jnp.asarray, _stream("cross", np.random.default_rng(9), 120))
+    whole = fused_j(cfg, lwpr.init(cfg), X, Y, "cpu")
+    chunks = jax.jit(lambda s, X, Y: jax.lax.scan(
+        lambda s, xy: (fused.fit(cfg, s, *xy), None), s,
+        (X.reshape(4, 30, 2), Y.reshape(4, 30, 1)))[0])(lwpr.init(cfg), X, Y)
+    assert_same_state(chunks, whole, tol=1e-300)  # bit for bit
+
+
 def test_bad_arguments_named_before_compile():
     cfg = _small()
     st = lwpr.init(cfg)
@@ -184,8 +197,8 @@ def test_auto_slots():
 
 @pytest.mark.skipif(jax.default_backend() not in ("cpu", "gpu"),
                     reason="compiled kernels: C++ on a CPU, Triton on a GPU")
-@pytest.mark.parametrize("kind, kw, max_rfs", [("cross", CROSS, 24), ("cross", PRUNE, 24),
-                                               ("map3", MAP3, 16), ("proj", PROJ, 8)])
+@pytest.mark.parametrize("kind, kw, max_rfs", [("cross", CROSS, 24), slow("cross", PRUNE, 24),
+                                               slow("map3", MAP3, 16), slow("proj", PROJ, 8)])
 def test_compiled_kernel_equals_fit_in_float32(kind, kw, max_rfs):
     """The backend's compiled kernel in float32, 64 models of 400 samples each
     from empty: the same RFs in the same slots and counters as lwpr.fit in

@@ -44,7 +44,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 from jlearn import scalarize as sc
-from jlearn.lwpr import engine, fused_cpu, rule
+from jlearn.lwpr import engine, rule
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.engine import LWPRState
 from jlearn.lwpr.rule import RFState
@@ -394,6 +394,8 @@ def _fit_many(cfg: LWPRConfig, kernel: str, block: int, slots, rfs, counters, X,
     yn = jnp.where(ok[..., None], Y, 0.0) / norm_out
     lay = layout(cfg, np.dtype(dt).name)
     if kernel == "cpu":
+        from jlearn.lwpr import fused_cpu
+
         rfs, cnt = fused_cpu.run(cfg, lay, rfs, xn, yn, ok)
     else:
         rfs, cnt = _pallas(cfg, lay, block, slots, kernel == "interpret", rfs, xn, yn, ok)

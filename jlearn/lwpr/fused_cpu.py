@@ -29,11 +29,11 @@ import numpy as np
 
 from jlearn import cgen
 from jlearn import scalarize as sc
-from jlearn.lwpr import rule
+from jlearn.lwpr import fused, rule
 from jlearn.lwpr.config import LWPRConfig
+from jlearn.lwpr.fused import INTS
 from jlearn.lwpr.rule import RFState
 
-INTS = ("trustworthy", "n_reg")  # per slot, in this order in the int rows
 _TARGETS: dict[str, str] = {}  # library path -> registered FFI target name
 _LIBS: list = []  # the loaded libraries, kept loaded
 
@@ -217,8 +217,6 @@ def _store_fields(p: cgen.Program, lay, dt, rf: RFState, row: str, ints: str, ac
 
 def _functions(cfg: LWPRConfig, dt_name: str) -> str:
     """The rule's functions for one slot, as C++."""
-    from jlearn.lwpr import fused
-
     fns = fused._rule_fns(cfg, dt_name)
     lay = fused.layout(cfg, dt_name)
     dt = np.dtype(dt_name)
@@ -292,8 +290,6 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
 @functools.lru_cache(maxsize=None)
 def source(cfg: LWPRConfig, dt_name: str) -> str:
     """The kernel's C++ source for cfg in float dtype dt_name."""
-    from jlearn.lwpr import fused
-
     lay = fused.layout(cfg, dt_name)
     subs = {"K": cfg.max_rfs, "N": cfg.n_in, "O": cfg.n_out, "ROW": lay.row,
             "REAL": cgen.ctype(dt_name), "FFI": {"float32": "F32", "float64": "F64"}[dt_name],
@@ -322,8 +318,6 @@ def run(cfg: LWPRConfig, lay, rfs: RFState, xn, yn, ok):
     """The stream xn (B, T, n_in), yn (B, T, n_out), ok (B, T) learned by the
     B models' slots rfs (B, n_out, K, ...). Returns (rfs, counts (3, B, O):
     overflows, projection overflows, prunes)."""
-    from jlearn.lwpr import fused
-
     B = xn.shape[0]
     O, K = cfg.n_out, cfg.max_rfs
     dt_name = np.dtype(xn.dtype).name

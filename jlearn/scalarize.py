@@ -25,6 +25,7 @@ NotImplementedError naming it.
 
 from __future__ import annotations
 
+import abc
 import functools
 
 import jax
@@ -48,17 +49,19 @@ class Lazy:
         return self._value
 
 
-class Symbolic:
-    """An element that is a value of another program: `apply` writes the
-    operation there and returns its result (another element)."""
+class Symbolic(abc.ABC):
+    """An element that is a value of another program (`jlearn.cgen.Sym`)."""
 
     __slots__ = ()
 
+    @abc.abstractmethod
     def apply(self, prim, params, elems, in_dtypes, out_dtype):
-        raise NotImplementedError
+        """prim on elems (this one among them) written in the program; its
+        result, another element."""
 
+    @abc.abstractmethod
     def astype(self, dtype):
-        raise NotImplementedError
+        """This element converted to dtype."""
 
 
 def force(e):

@@ -18,10 +18,10 @@ best time of each is kept. Parts:
     have the same RFs.
 (b) --batches B1,B2,...: B copies of the trained cross model, each on its
     own stream, in one jitted vmap(fit) (for a GPU; not pinned).
-(f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (GPU
-    only: Pallas Triton), for each --fused BLOCKxSLOTS (default: its own
-    choice); also the largest field difference from part b's models
-    (float32 rounding) and whether every model has the same RFs.
+(f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (Pallas
+    Triton on a GPU, for each --fused BLOCKxSLOTS, default its own choice; C++
+    on a CPU, over all cores); also the largest field difference from part
+    b's models (float32 rounding) and whether every model has the same RFs.
 
 Also prints the bytes per model of each state and the instruction count of
 each compiled program (which, unlike a time on a shared machine, does not

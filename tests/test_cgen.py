@@ -142,3 +142,8 @@ def test_missing_compiler_is_named(monkeypatch):
     monkeypatch.setenv("CXX", "no-such-c++")
     with pytest.raises(RuntimeError, match="no-such-c\\+\\+"):
         cgen.build("// a source never built before\n")
+
+
+def test_dtype_without_cpp_type_is_named():
+    with pytest.raises(NotImplementedError, match="float16"):
+        compiled(lambda a: a * 2, [np.float16], np.float16)

@@ -84,6 +84,37 @@ class Layout:
         return self.offset[name] + int(np.ravel_multi_index(idx, self.shape[name])
                                        if self.shape[name] else 0)
 
+    def elements(self, lead, active, int_at, float_at) -> RFState:
+        """A slot's fields as object arrays of elements (leading axes lead),
+        each made by a call: active() the active flag, int_at(j, dtype) int
+        field INTS[j], float_at(col) the float component at row place col."""
+        out = {"active": sc.elements(lead, lambda idx: active())}
+        for j, name in enumerate(INTS):
+            dt = getattr(self.blank, name).dtype
+            out[name] = sc.elements(lead, lambda idx, j=j, dt=dt: int_at(j, dt))
+        for name in self.offset:
+            out[name] = sc.elements(lead + self.shape[name], lambda idx, name=name: float_at(
+                self.index(name, idx[len(lead):])))
+        return RFState(**out)
+
+    def stores(self, rf: RFState, lead=(), old: RFState | None = None):
+        """(kind, place, element, dtype) for each component of rf (leading
+        axes lead) to store: kind "active", "int" (place j of INTS) or "float"
+        (place: row column). With old (the elements the rule was given), only
+        the components the rule changed."""
+        for name in RFState._fields:
+            arr = getattr(rf, name)
+            dt = getattr(self.blank, name).dtype
+            for idx in np.ndindex(arr.shape):
+                if old is not None and arr[idx] is getattr(old, name)[idx]:
+                    continue  # the rule left it unchanged
+                if name == "active":
+                    yield "active", None, arr[idx], dt
+                elif name in INTS:
+                    yield "int", INTS.index(name), arr[idx], dt
+                else:
+                    yield "float", self.index(name, idx[len(lead):]), arr[idx], dt
+
 
 # --------------------------------------------------------------------------
 # The rule, traced for one RF
@@ -163,45 +194,28 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
         def slot_fields(lanes, k, mask, lead):
             """An RFState of Lazy elements (leading axes `lead`) for slots k
             of lanes: each component loaded (where mask) on first use."""
-            def get_float(col):
-                if mask is None:
-                    return fl_ref[lanes, k, col]
-                return load(fl_ref.at[lanes, k, col], mask=mask, other=0.0)
+            def get(ref, idx, other):
+                return ref[idx] if mask is None else load(ref.at[idx], mask=mask, other=other)
 
-            def get_int(j):
-                if mask is None:
-                    return int_ref[lanes, k, j]
-                return load(int_ref.at[lanes, k, j], mask=mask, other=0)
-
-            out = {"active": sc.elements(lead, lambda idx: sc.Lazy(
-                lambda: (act_ref[k, lanes] if mask is None else load(
-                    act_ref.at[k, lanes], mask=mask, other=0)) != 0))}
-            out["trustworthy"] = sc.elements(lead, lambda idx: sc.Lazy(lambda: get_int(0) != 0))
-            out["n_reg"] = sc.elements(lead, lambda idx: sc.Lazy(lambda: get_int(1)))
-            for name in lay.offset:
-                out[name] = sc.elements(
-                    lead + lay.shape[name], lambda idx, name=name: sc.Lazy(functools.partial(
-                        get_float, lay.index(name, idx[len(lead):]))))
-            return RFState(**out)
+            return lay.elements(
+                lead,
+                active=lambda: sc.Lazy(lambda: get(act_ref, (k, lanes), 0) != 0),
+                int_at=lambda j, dt: sc.Lazy(lambda: (lambda v: v != 0 if dt == bool else v)(
+                    get(int_ref, (lanes, k, j), 0))),
+                float_at=lambda col: sc.Lazy(lambda: get(fl_ref, (lanes, k, col), 0.0)))
 
         def store_fields(rf, lanes, k, mask, old=None):
             """Every component of rf stored in slots k of lanes where mask;
             with `old` (rf's inputs, a leading axis of one RF), only the
             components that are not old's."""
-            for name in RFState._fields:
-                arr = getattr(rf, name)
-                for idx in np.ndindex(arr.shape):
-                    if old is not None and arr[idx] is getattr(old, name)[idx]:
-                        continue  # the rule left it unchanged
-                    val = sc.lanes(arr[idx], mask.shape, getattr(lay.blank, name).dtype)
-                    comp = idx[1:] if old is not None else idx
-                    if name == "active":
-                        store(act_ref.at[k, lanes], val.astype(jnp.int32), mask=mask)
-                    elif name in INTS:
-                        store(int_ref.at[lanes, k, INTS.index(name)], val.astype(jnp.int32),
-                              mask=mask)
-                    else:
-                        store(fl_ref.at[lanes, k, lay.index(name, comp)], val, mask=mask)
+            for kind, place, e, dt in lay.stores(rf, (1,) if old is not None else (), old):
+                val = sc.lanes(e, mask.shape, dt)
+                if kind == "active":
+                    store(act_ref.at[k, lanes], val.astype(jnp.int32), mask=mask)
+                elif kind == "int":
+                    store(int_ref.at[lanes, k, place], val.astype(jnp.int32), mask=mask)
+                else:
+                    store(fl_ref.at[lanes, k, place], val, mask=mask)
 
         def one(v):
             return sc.elements((1,), lambda idx: v)
@@ -461,6 +475,8 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int 
         if block * (slots or 1) < 32:
             raise ValueError(f"lwpr.fused.fit: block * slots = {block * (slots or 1)} must be "
                              f">= 32 on a GPU (a warp of threads)")
+    if kernel == "cpu":
+        block, slots = 1, None  # the GPU kernel's; not part of the CPU kernel's cache key
     lead = lambda a: jnp.asarray(a)[None]  # noqa: E731
     rfs, counters = _batched(cfg, kernel, int(block), None if slots is None else int(slots))(
         jax.tree_util.tree_map(lead, state.rfs), tuple(map(lead, state.counters)),

@@ -31,7 +31,6 @@ from jlearn import cgen
 from jlearn import scalarize as sc
 from jlearn.lwpr import fused, rule
 from jlearn.lwpr.config import LWPRConfig
-from jlearn.lwpr.fused import INTS
 from jlearn.lwpr.rule import RFState
 
 _TARGETS: dict[str, str] = {}  # library path -> registered FFI target name
@@ -189,30 +188,21 @@ def _function(signature: str, prog: cgen.Program) -> str:
 
 def _fields(p: cgen.Program, lay, dt, row: str, ints: str, act: str, lead=()) -> RFState:
     """An RFState of loads from one slot's float row, int row and active flag."""
-    out = {"active": p.loads(lead, lambda idx: f"({act}[0] != 0)", bool),
-           "trustworthy": p.loads(lead, lambda idx: f"({ints}[0] != 0)", bool),
-           "n_reg": p.loads(lead, lambda idx: f"{ints}[1]", np.int32)}
-    for name in lay.offset:
-        out[name] = p.loads(lead + lay.shape[name], lambda idx, name=name: (
-            f"{row}[{lay.index(name, idx[len(lead):])}]"), dt)
-    return RFState(**out)
+    return lay.elements(
+        lead, active=lambda: p.load(f"({act}[0] != 0)", bool),
+        int_at=lambda j, d: p.load(f"({ints}[{j}] != 0)" if d == bool else f"{ints}[{j}]", d),
+        float_at=lambda col: p.load(f"{row}[{col}]", dt))
 
 
-def _store_fields(p: cgen.Program, lay, dt, rf: RFState, row: str, ints: str, act: str,
+def _store_fields(p: cgen.Program, lay, rf: RFState, row: str, ints: str, act: str,
                   lead=(), old: RFState | None = None) -> None:
     """Every component of rf stored to a slot; with `old` (the inputs), only
     those the rule changed."""
-    for name in RFState._fields:
-        arr = getattr(rf, name)
-        for idx in np.ndindex(arr.shape):
-            if old is not None and arr[idx] is getattr(old, name)[idx]:
-                continue
-            if name == "active":
-                p.store(f"{act}[0]", arr[idx], np.int32)
-            elif name in INTS:
-                p.store(f"{ints}[{INTS.index(name)}]", arr[idx], np.int32)
-            else:
-                p.store(f"{row}[{lay.index(name, idx[len(lead):])}]", arr[idx], dt)
+    for kind, place, e, dt in lay.stores(rf, lead, old):
+        if kind == "float":
+            p.store(f"{row}[{place}]", e, dt)
+        else:
+            p.store(f"{ints}[{place}]" if kind == "int" else f"{act}[0]", e, np.int32)
 
 
 def _functions(cfg: LWPRConfig, dt_name: str) -> str:
@@ -255,7 +245,7 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
     new, _, _, p_ovf = sc.call(
         *fns["learn"], rf, p.loads((1,), lambda _: "w", dt), sc.constants(np.array([True])),
         p.loads((1, n), lambda idx: f"dx[{idx[1]}]", dt), xs(p), p.loads((), lambda _: "y", dt))
-    _store_fields(p, lay, dt, new, "row", "ints", "act", (1,), old=rf)
+    _store_fields(p, lay, new, "row", "ints", "act", (1,), old=rf)
     p.store("povf[0]", p_ovf[()], np.int32)
     out.append(_function("learn(real* row, int32_t* ints, int32_t* act, real w, const real* dx, "
                          "const real* x, real y, int32_t* povf)", p))
@@ -273,7 +263,7 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
     near = _fields(p, lay, dt, "near", "near_ints", "near_act")
     new = sc.call(*fns["new_rf"], near, p.loads((), lambda _: "w1", dt), xs(p),
                   p.loads((), lambda _: "y", dt))
-    _store_fields(p, lay, dt, new, "row", "ints", "act")
+    _store_fields(p, lay, new, "row", "ints", "act")
     out.append(_function("new_rf(const real* near, const int32_t* near_ints, "
                          "const int32_t* near_act, real w1, const real* x, real y, real* row, "
                          "int32_t* ints, int32_t* act)", p))

@@ -6,7 +6,7 @@ A grey image is resized to ``image_size`` x ``image_size``, prefiltered
 bank of ``n_scales`` x ``n_orientations`` Gabor-like transfer functions
 (``createGabor.m``), and the response magnitudes are averaged over
 ``n_blocks`` x ``n_blocks`` Gaussian channels regularly spaced over the
-image. Defaults are those of ../shared/docs/drive-design.md, "Perception:
+image. Defaults are those of docs/drive-design.md, "Perception:
 visual Gist": 4 x 8 x 64 = 2048 features.
 
 Feature order (both implementations): the flat vector is the C-order

@@ -164,7 +164,7 @@ class LWPRConfig:
 
     @property
     def init_n_reg(self) -> int:
-        """Projections of a fresh RF: 2 if N > 1 else 1 (doc, constants)."""
+        """Projections of a fresh RF: 2 if N > 1 else 1 (doc, "Fixed constants")."""
         return 2 if self.n_in > 1 else 1
 
     def _mat(self, v) -> np.ndarray:

@@ -197,7 +197,7 @@ def log_kernel(cfg, q):
 
 
 def kernel_derivs(cfg, w):
-    """dw/dq and d2w/dq2 as functions of w (doc, distance-metric update)."""
+    """dw/dq and d2w/dq2 as functions of w (doc, "Distance-metric update")."""
     if cfg.kernel == "gaussian":
         return -0.5 * w, 0.25 * w
     return -0.5 * jnp.sqrt(w), jnp.where(w > 0.0, 0.125, 0.0)

@@ -113,10 +113,11 @@ class JaxConf:
     cache_dir: Optional[str] = "~/.cache/jlearn/jax"  # compilation cache + kept programs; null: off
     preallocate: Optional[bool] = None  # null: false under multi-process launchers
     x64: bool = False  # the driving scenario's float64 (reaching: experiment.precision)
-    # XLA's CPU fusion emitters; null: off for experiment=reach_pose (with them one
-    # kinematics pass of the 7-DoF arm took 33 ms on the 2-core VM, without 0.37 ms:
-    # results/bench/reach_pose_sweep_cpu.md), on (XLA's default) for the others, whose
-    # committed arrays were made with them.
+    # XLA's CPU fusion emitters; null: off for experiment=reach_pose where this jaxlib can
+    # turn them off (with them one kinematics pass of the 7-DoF arm took 33 ms on the 2-core
+    # VM, without 0.37 ms: results/bench/reach_pose_sweep_cpu.md), on (XLA's default) for the
+    # others, whose committed arrays were made with them. false needs a jaxlib that has the
+    # flag (cpu_fusion_flag_known).
     cpu_fusion_emitters: Optional[bool] = None
 
     def __post_init__(self):
@@ -124,6 +125,11 @@ class JaxConf:
                "a platform list such as cpu or cuda, or null")
         _check(self.cpu_fusion_emitters in (None, True, False), "jax.cpu_fusion_emitters",
                self.cpu_fusion_emitters, "true, false or null")
+        if self.cpu_fusion_emitters is False and not cpu_fusion_flag_known():
+            _check(False, "jax.cpu_fusion_emitters", False,
+                   f"true or null with jaxlib {_jaxlib_version_text()} (XLA's flag that turns "
+                   f"the emitters off, {NO_CPU_FUSION_EMITTERS.split('=')[0]}, is gone since "
+                   f"jaxlib {'.'.join(map(str, CPU_FUSION_FLAG_REMOVED_IN))})")
 
 
 # --------------------------------------------------------------------------- generated schemas
@@ -607,15 +613,44 @@ def job_tag() -> str:
 
 
 NO_CPU_FUSION_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+# The first jaxlib whose XLA does not know that flag (tried: 0.10.2 and 0.11.0 know it, 0.11.1
+# and 0.11.2 do not; a removed flag does not return). An unknown flag in XLA_FLAGS aborts the
+# process when the first backend starts, so the flag is set only where it is known.
+CPU_FUSION_FLAG_REMOVED_IN = (0, 11, 1)
+
+
+def _jaxlib_version() -> tuple:
+    from jaxlib.version import __version_info__  # the version only: no backend, no XLA_FLAGS
+
+    return tuple(__version_info__)
+
+
+def _jaxlib_version_text() -> str:
+    return ".".join(map(str, _jaxlib_version()))
+
+
+def cpu_fusion_flag_known(version: Optional[tuple] = None) -> bool:
+    """Whether XLA in jaxlib `version` (default: the installed one) knows
+    --xla_cpu_use_fusion_emitters (CPU_FUSION_FLAG_REMOVED_IN)."""
+    v = _jaxlib_version() if version is None else version
+    return tuple(int(p) for p in v[:3]) < CPU_FUSION_FLAG_REMOVED_IN
 
 
 def cpu_fusion_flag(enabled: Optional[bool], kind: Optional[str]) -> None:
     """Turn XLA's CPU fusion emitters off through XLA_FLAGS where `enabled` is false, or
-    null for the pose experiment (JaxConf.cpu_fusion_emitters); acts before a backend
-    starts, and a flag already in XLA_FLAGS wins."""
+    null for the pose experiment (JaxConf.cpu_fusion_emitters), if this jaxlib knows the flag
+    (null on one that does not: the emitters stay on); acts before a backend starts, and a
+    flag already in XLA_FLAGS wins, unless this jaxlib does not know it: then a ConfigError
+    names it instead of XLA aborting the process."""
     off = enabled is False or (enabled is None and kind == "reach_pose")
     flags = os.environ.get("XLA_FLAGS", "")
-    if off and "xla_cpu_use_fusion_emitters" not in flags:
+    known = cpu_fusion_flag_known()
+    name = NO_CPU_FUSION_EMITTERS.split("=")[0]
+    if name in flags and not known:
+        raise ConfigError(f"XLA_FLAGS holds {name}, which jaxlib {_jaxlib_version_text()} does "
+                          f"not know (XLA would abort at its first backend): remove it, and set "
+                          f"jax.cpu_fusion_emitters instead, got XLA_FLAGS={flags!r}")
+    if off and known and name not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {NO_CPU_FUSION_EMITTERS}".strip()
 
 

@@ -578,9 +578,15 @@ def test_code_files_follow_each_experiments_imports():
         app.code_files("nope")
 
 
-def test_cpu_fusion_flag_follows_the_experiment(monkeypatch):
+@pytest.mark.parametrize("version", [(0, 10, 2), (0, 11, 2)])
+def test_cpu_fusion_flag_follows_the_experiment(monkeypatch, version):
     """jax.cpu_fusion_emitters: null turns XLA's CPU fusion emitters off for the pose
-    experiment only; false turns them off anywhere; a setting already in XLA_FLAGS wins."""
+    experiment only; false turns them off anywhere; a setting already in XLA_FLAGS wins.
+    With a jaxlib whose XLA has no such flag (0.11.1 on) nothing is set, false is a config
+    error and the flag in XLA_FLAGS is named instead of XLA aborting."""
+    monkeypatch.setattr(app, "_jaxlib_version", lambda: version)
+    known = version < (0, 11, 1)
+    assert app.cpu_fusion_flag_known() == known
     for enabled, kind, want_off in ((None, "reach_pose", True), (None, "reach", False),
                                     (None, "drive", False), (False, "reach", True),
                                     (True, "reach_pose", False)):
@@ -588,12 +594,40 @@ def test_cpu_fusion_flag_follows_the_experiment(monkeypatch):
         app.cpu_fusion_flag(enabled, kind)
         flags = os.environ["XLA_FLAGS"]
         assert flags.startswith("--xla_dump_to=/tmp/x")
-        assert (app.NO_CPU_FUSION_EMITTERS in flags) == want_off, (enabled, kind, flags)
+        assert (app.NO_CPU_FUSION_EMITTERS in flags) == (want_off and known), (enabled, kind)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    app.cpu_fusion_flag(None, "reach_pose")
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    if known:
+        app.cpu_fusion_flag(None, "reach_pose")
+        assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+        assert app.JaxConf(cpu_fusion_emitters=False).cpu_fusion_emitters is False
+    else:
+        with pytest.raises(app.ConfigError, match="XLA_FLAGS holds --xla_cpu_use_fusion"):
+            app.cpu_fusion_flag(None, "reach")
+        with pytest.raises(app.ConfigError, match=r"jax.cpu_fusion_emitters must be true or "
+                                                  r"null with jaxlib 0.11.2 .*got False"):
+            app.JaxConf(cpu_fusion_emitters=False)
     with pytest.raises(app.ConfigError, match="jax.cpu_fusion_emitters"):
         app.JaxConf(cpu_fusion_emitters="off")
+
+
+def test_cpu_fusion_flag_table_matches_the_installed_xla():
+    """CPU_FUSION_FLAG_REMOVED_IN against the installed XLA: a process given the flag starts a
+    CPU backend exactly where the table says the flag is known (else XLA aborts it), and the
+    pose experiment's setup starts one on either."""
+    code = "import jax.numpy as jnp; print(float(jnp.ones(3).sum()))"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": app.NO_CPU_FUSION_EMITTERS}
+    raw = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert (raw.returncode == 0) == app.cpu_fusion_flag_known(), raw.stderr[-500:]
+    if raw.returncode:
+        assert "Unknown flag in XLA_FLAGS" in raw.stderr
+    setup = ("import os; from jlearn import app; "
+             "app.setup_jax(app.JaxConf(cache_dir=None), app.BASIC_LAUNCHER, 'reach_pose'); "
+             "print(os.environ.get('XLA_FLAGS', '')); " + code)
+    env.pop("XLA_FLAGS")
+    run = subprocess.run([sys.executable, "-c", setup], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-500:]
+    assert run.stdout.split("\n")[:2] == [
+        app.NO_CPU_FUSION_EMITTERS if app.cpu_fusion_flag_known() else "", "3.0"]
 
 
 def test_lanes_value_is_checked_with_the_config():

@@ -22,9 +22,15 @@ import sys
 import tempfile
 import time
 
-FLAG = "--xla_cpu_use_fusion_emitters=false"
+from jlearn import app  # starts no backend: XLA_FLAGS still acts
+
+FLAG = app.NO_CPU_FUSION_EMITTERS
+
 if "--child" in sys.argv:  # the setting of this process, before JAX starts
     on = sys.argv[sys.argv.index("--emitters") + 1] == "on"
+    if not on and not app.cpu_fusion_flag_known():
+        sys.exit(f"--emitters off: this jaxlib's XLA has no {FLAG.split('=')[0]} (gone since "
+                 f"jaxlib {'.'.join(map(str, app.CPU_FUSION_FLAG_REMOVED_IN))}); use --emitters on")
     os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + ("" if on else " " + FLAG)
 
 import jax

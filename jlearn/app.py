@@ -36,7 +36,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from jlearn import results
+from jlearn import plain, results
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 RESULTS_FILE = results.RESULTS_FILE
@@ -185,15 +185,9 @@ def _export(cls: type) -> type:
 
 
 def field_default(cls: type, name: str, default: Any = None) -> Any:
-    """The value of field `name` in instance `default`, else the class's declared default."""
-    if default is not None:
-        return getattr(default, name)
-    f = {g.name: g for g in dataclasses.fields(cls)}[name]
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
-    return MISSING
+    """The value of field `name` in instance `default`, else the class's declared default
+    (omegaconf's MISSING when it has none)."""
+    return plain.field_default(cls, name, default, MISSING)
 
 
 def _hints(cls: type) -> Dict[str, Any]:
@@ -238,32 +232,7 @@ def schema_of(cls: type, name: str, default: Any = None, only: Optional[Sequence
     return _export(dataclasses.make_dataclass(name, specs))
 
 
-def _tuples(x: Any) -> Any:
-    if isinstance(x, (list, tuple)):
-        return tuple(_tuples(v) for v in x)
-    return x
-
-
-def build_dataclass(cls: type, data: Dict[str, Any], default: Any = None) -> Any:
-    """Instantiate `cls` from plain `data` (nested dataclasses and tuples of them); fields
-    absent from `data` keep their value in `default` (or the declared default)."""
-    kw = {}
-    for f in dataclasses.fields(cls):
-        if not f.init or f.name not in data:
-            continue
-        v = data[f.name]
-        dv = field_default(cls, f.name, default)
-        if dataclasses.is_dataclass(dv) and not isinstance(dv, type) and isinstance(v, dict):
-            v = build_dataclass(type(dv), v, dv)
-        elif isinstance(dv, tuple) and dv and dataclasses.is_dataclass(dv[0]) and isinstance(
-                v, (list, tuple)):
-            v = tuple(build_dataclass(type(dv[0]), e) for e in v)
-        else:
-            v = _tuples(v)
-        kw[f.name] = v
-    if default is not None:
-        return dataclasses.replace(default, **kw)
-    return cls(**kw)
+build_dataclass = plain.build
 
 
 def _experiment_class(kind: str) -> type:
@@ -749,14 +718,17 @@ def _asdict(obj) -> Any:
     return obj
 
 
-def _save_job(cfg: DictConfig, out_dir: str, path: str, arrays, meta, problems, label: str):
-    """A job's files: fail on the arrays' check problems, else config.yaml and the results
-    file (atomic) in out_dir."""
+def _save_job(cfg: DictConfig, out_dir: str, path: str, arrays, meta, problems, label: str,
+              rows=None):
+    """A job's files: fail on the arrays' check problems, else config.yaml, the results
+    file and its summary (results.save_summary; rows: a driving job's metric rows) in
+    out_dir, each atomic."""
     if problems:
         raise RuntimeError(f"{label}: the run's arrays fail their checks: {'; '.join(problems)}")
     os.makedirs(out_dir, exist_ok=True)
     results.save_text(os.path.join(out_dir, CONFIG_FILE), OmegaConf.to_yaml(cfg, resolve=True))
     results.save(path, arrays, meta)
+    results.save_summary(out_dir, arrays, meta, rows)
 
 
 def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
@@ -892,7 +864,8 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    _save_job(cfg, out_dir, path, arrays, meta, results.check_drive(arrays, expect), "drive")
+    _save_job(cfg, out_dir, path, arrays, meta, results.check_drive(arrays, expect), "drive",
+              res["rows"])
     table = drive_report.write(dcfg, arrays, meta, out_dir)
     log(f"drive: {e.seeds} seed(s), {elapsed:.1f} s -> {out_dir}")
     return {"skipped": False, "path": path, "elapsed_s": elapsed, "table": table}

@@ -189,3 +189,180 @@ def validate(path: str, signature: Optional[Mapping[str, Any]] = None,
     if problems:
         raise ResultsError(f"{path}: " + "; ".join(problems))
     return arrays, meta
+
+
+# --------------------------------------------------------------------------- summaries
+#
+# A job's summary.npz, beside its full file, keeps what its report reads (the tables,
+# tests and figures of jlearn-report) at the precision they use, with the full file's
+# metadata; the repository commits summaries, the full arrays stay in outputs/.
+
+SUMMARY_FILE = "summary.npz"
+SUMMARY_VERSION = 1
+# per-target arrays each experiment's summary keeps, (S, R, T); counts are stored in the
+# smallest unsigned type that holds them, errors as float32 (the report prints them with
+# at most 4 significant digits)
+SUMMARY_FIELDS = {
+    "reach": ("moves", "reached", "n_rfs", "cluster"),
+    "reach_pose": ("moves", "probes", "reached", "n_rfs", "cluster", "oracle_iters",
+                   "oracle_reached", "true_pos_error", "true_ang_error", "oracle_pos_error",
+                   "oracle_ang_error"),
+}
+SUMMARY_FLOATS = ("true_pos_error", "true_ang_error", "oracle_pos_error", "oracle_ang_error",
+                  "q6_final")
+# the driving run's frame fields its figures draw, kept for its first seed
+DRIVE_SUMMARY_FIELDS = ("x", "y", "mode", "progress", "u_exec", "u_teacher", "u_pred",
+                        "pred_valid")
+
+
+def full_file(meta: Mapping[str, Any]) -> str:
+    """The name of the full results file of an experiment's job."""
+    return DRIVE_FILE if meta.get("experiment") == "drive" else RESULTS_FILE
+
+
+def _compact(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.dtype == bool:
+        return a
+    if name in SUMMARY_FLOATS or a.dtype.kind == "f":
+        return a.astype(np.float32)
+    if a.size and a.min() >= 0:
+        return a.astype(np.min_scalar_type(int(a.max())))
+    return a
+
+
+def summary_of(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
+               rows: Optional[List[Mapping[str, Any]]] = None):
+    """(arrays, meta) of the summary of a full results file.
+
+    reach / reach_pose: the SUMMARY_FIELDS (S, R, T) and n_overflow (S, R); a pose job with
+    near-singular targets also q6_final = |joint 6| at the end of each target. drive: the
+    DRIVE_SUMMARY_FIELDS of the first seed, (1, T) per phase, and rows (required): the
+    per-phase, per-seed metric rows of every seed (jlearn.drive.scenario.phase_tables).
+    The metadata is the full file's, plus `summary` (version, the full file's name, fields).
+    """
+    kind = meta.get("experiment")
+    if kind in SUMMARY_FIELDS:
+        out = {f: _compact(arrays[f], f) for f in SUMMARY_FIELDS[kind] + ("n_overflow",)}
+        if kind == "reach_pose" and (meta.get("config") or {}).get("singular"):
+            out["q6_final"] = _compact(np.abs(np.asarray(arrays["q_final"])[..., 5]), "q6_final")
+    elif kind == "drive":
+        if rows is None:
+            raise ValueError("summary_of: a drive summary needs the metric rows of its seeds")
+        out = {f"{ph}/{f}": _compact(np.asarray(arrays[f"{ph}/{f}"])[:1], f)
+               for ph in meta["frames"] for f in DRIVE_SUMMARY_FIELDS}
+    else:
+        raise ResultsError(f"no summary format for experiment {kind!r}")
+    smeta = dict(meta)
+    smeta["summary"] = {"version": SUMMARY_VERSION, "of": full_file(meta),
+                        "fields": sorted(out)}
+    if kind == "drive":
+        smeta["rows"] = [{k: (v.item() if isinstance(v, np.generic) else v)
+                          for k, v in r.items()} for r in rows]
+    return out, smeta
+
+
+def save_summary(out_dir: str, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
+                 rows: Optional[List[Mapping[str, Any]]] = None) -> str:
+    """Write the summary of a job's full arrays as out_dir/summary.npz (atomic); checked
+    before it is written (ResultsError naming the problems)."""
+    sarr, smeta = summary_of(arrays, meta, rows)
+    path = os.path.join(out_dir, SUMMARY_FILE)
+    problems = check_summary(sarr, smeta)
+    if problems:
+        raise ResultsError(f"{path}: " + "; ".join(problems))
+    return save(path, sarr, smeta)
+
+
+def check_summary(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> List[str]:
+    """What is wrong with a summary's arrays against its own metadata (empty: nothing):
+    the fields of its experiment, shapes, integer / bool / float types, counts >= 0 and
+    within max_moves, probes <= moves, errors finite and >= 0; a drive summary's rows one
+    per phase and seed."""
+    s = meta.get("summary")
+    if not isinstance(s, dict) or s.get("version") != SUMMARY_VERSION:
+        return [f"not a summary of version {SUMMARY_VERSION} (summary metadata {s!r})"]
+    kind = meta.get("experiment")
+    try:
+        if kind in SUMMARY_FIELDS:
+            return _check_reach_summary(arrays, meta, kind)
+        if kind == "drive":
+            return _check_drive_summary(arrays, meta)
+    except (KeyError, TypeError, ValueError) as e:
+        return [f"metadata incomplete ({type(e).__name__}: {e})"]
+    return [f"unknown experiment {kind!r} in its metadata"]
+
+
+def _check_reach_summary(arrays, meta, kind) -> List[str]:
+    S, R, T = len(meta["sigmas"]), len(meta["run_ids"]), int(meta["n_targets"])
+    want = {f: (S, R, T) for f in SUMMARY_FIELDS[kind]}
+    want["n_overflow"] = (S, R)
+    if kind == "reach_pose" and (meta.get("config") or {}).get("singular"):
+        want["q6_final"] = (S, R, T)
+    missing = sorted(set(want) - set(arrays))
+    if missing:
+        return [f"missing arrays {missing}"]
+    bad = [f"{f} has shape {tuple(arrays[f].shape)}, the metadata gives {s}"
+           for f, s in want.items() if tuple(arrays[f].shape) != s]
+    if bad:
+        return bad
+    for f in want:
+        a = arrays[f]
+        if f in ("reached", "oracle_reached"):
+            if a.dtype != bool:
+                bad.append(f"{f} has dtype {a.dtype}, not bool")
+        elif f in SUMMARY_FLOATS:
+            if a.dtype.kind != "f":
+                bad.append(f"{f} has dtype {a.dtype}, not float")
+            elif not np.all(np.isfinite(a)) or (a.size and a.min() < 0):
+                bad.append(f"{f} has non-finite or negative values")
+        elif a.dtype.kind not in "iu":
+            bad.append(f"{f} has dtype {a.dtype}, not an integer")
+        elif a.size and a.min() < 0:
+            bad.append(f"{f} has negative values (min {a.min()})")
+    if bad:
+        return bad
+    moves = arrays["moves"]
+    if moves.size and moves.max() > int(meta["max_moves"]):
+        bad.append(f"moves exceed max_moves={meta['max_moves']} (max {moves.max()})")
+    if "probes" in arrays and np.any(arrays["probes"] > moves):
+        bad.append("probes exceed moves")
+    return bad
+
+
+def _check_drive_summary(arrays, meta) -> List[str]:
+    bad = []
+    for ph, n in meta["frames"].items():
+        for f in DRIVE_SUMMARY_FIELDS:
+            k = f"{ph}/{f}"
+            if k not in arrays:
+                bad.append(f"missing array {k}")
+            elif tuple(arrays[k].shape) != (1, int(n)):
+                bad.append(f"{k} has shape {tuple(arrays[k].shape)}, the metadata gives "
+                           f"{(1, int(n))}")
+        if bad:
+            continue
+        if not np.all(np.isin(arrays[f"{ph}/mode"], DRIVE_MODES)):
+            bad.append(f"{ph}/mode has values outside {DRIVE_MODES}")
+        for f in ("x", "y", "progress"):
+            if not np.all(np.isfinite(arrays[f"{ph}/{f}"])):
+                bad.append(f"{ph}/{f} has non-finite values")
+    rows = meta.get("rows")
+    want = sorted((ph, int(sd)) for ph in meta["frames"]
+                  for sd in (meta.get("seed_ids") or range(int(meta["seeds"]))))
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        bad.append("rows is not a list of metric rows")
+    elif sorted((r.get("phase"), r.get("seed")) for r in rows) != want:
+        bad.append(f"rows are not one per phase and seed ({len(rows)} rows, {len(want)} "
+                   "phase x seed pairs)")
+    return bad
+
+
+def load_summary(path: str) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
+    """(arrays, meta) of a summary file that passes `check_summary`, else ResultsError
+    naming the file."""
+    arrays, meta = load(path)
+    problems = check_summary(arrays, meta)
+    if problems:
+        raise ResultsError(f"{path}: " + "; ".join(problems))
+    return arrays, meta

@@ -390,6 +390,9 @@ def test_resume_skips_a_finished_job(tmp_path, fake_batch, capsys):
     assert arrays["moves"].shape == (3, 2, 4)
     assert meta["precision"] == "float64" and meta["config"]["precision"] == "float64"
     assert meta["config"]["lwpr"]["init_D"] == 400.0 and meta["wrap"] == "all"
+    sarr, smeta = results.load_summary(os.path.join(d, results.SUMMARY_FILE))
+    np.testing.assert_array_equal(sarr["moves"], arrays["moves"])
+    assert smeta["signature"] == meta["signature"]
     assert app.run_reach(cfg, d)["skipped"] and len(fake_batch) == 1
     assert "finished results" in capsys.readouterr().out
     # another config in the same folder is redone, and the log says why

@@ -162,6 +162,9 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
     arrays, meta = results.validate(os.path.join(out, results.DRIVE_FILE))
     assert meta["signature"]["experiment"]["pca_dim"] == 32 and meta["seeds"] == 2
     assert "| mean |" in open(os.path.join(out, "metrics.md")).read()
+    sarr, smeta = results.load_summary(os.path.join(out, results.SUMMARY_FILE))
+    assert len(smeta["rows"]) == 2 * len(meta["frames"])
+    np.testing.assert_array_equal(sarr["demo/x"], arrays["demo/x"][:1])
     assert app.run_drive(c, out)["skipped"] and len(calls) == 1
     # a file with impossible values is redone, and the log says why
     arrays["demo/mode"][0, 0] = 7

@@ -1,8 +1,9 @@
 """`jlearn-report PATH...`: reaching job outputs -> Markdown, CSV and LaTeX tables + PNG plots.
 
-A path is a results.npz, a job folder holding one, or a sweep folder (every results.npz
-below it); each file is checked (jlearn.results) and any failure is an error naming the
-file. The report is built in a temporary folder and renamed into place. Each results file
+A path is a results file, a job folder holding one, or a sweep folder (every job folder
+below it); a job folder's full file (results.npz) is read where it is there, else its
+summary.npz (jlearn.results: what the report reads; both give the same report). Each file
+is checked (jlearn.results) and any failure is an error naming the file. The report is built in a temporary folder and renamed into place. Each results file
 is one job (one method, all its noise levels and
 runs); a *cell* is one (job, noise level). The tables: movements per cluster (Tp totals) with
 the chapter's own numbers beside them, the last-100-targets summary (mean, bootstrap 95% CI,
@@ -75,22 +76,82 @@ class Cell:
     full_name: str = ""  # name plus the learner where cells have several (figures, verdicts)
 
 
+JOB_FILES = (results.RESULTS_FILE, results.DRIVE_FILE, results.SUMMARY_FILE)  # preferred first
+
+
 def find_results(paths: Sequence[str]) -> List[str]:
-    """The results files of the given paths (a file; a folder: every results.npz at or below
-    it), in order, each once; ReportError for a path that does not exist or holds none."""
+    """The results files of the given paths (a file; a folder: in every job folder at or
+    below it, its full results file, else its summary.npz), in order, each once; ReportError
+    for a path that does not exist or holds none."""
     found = []
     for p in paths:
         if os.path.isfile(p):
             here = [p]
         elif os.path.isdir(p):
-            here = sorted(os.path.join(root, RESULTS_FILE) for root, dirs, files in os.walk(p)
-                          if RESULTS_FILE in files and not os.path.basename(root).startswith("."))
+            here = sorted(os.path.join(root, next(n for n in JOB_FILES if n in files))
+                          for root, dirs, files in os.walk(p)
+                          if any(n in files for n in JOB_FILES)
+                          and not os.path.basename(root).startswith("."))
             if not here:
-                raise ReportError(f"{p}: no {RESULTS_FILE} at or below this folder")
+                raise ReportError(f"{p}: no {', '.join(JOB_FILES[:-1])} or {JOB_FILES[-1]} at "
+                                  "or below this folder")
         else:
             raise ReportError(f"{p}: no such file or folder")
         found += [f for f in here if f not in found]
     return found
+
+
+def drive_config(meta: Dict):
+    """The `scenario.DriveConfig` a driving job ran with, from its metadata."""
+    from jlearn import plain
+    from jlearn.drive import scenario
+
+    try:
+        return plain.build(scenario.DriveConfig, meta["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise results.ResultsError(f"the metadata's config is not a DriveConfig "
+                                   f"({type(e).__name__}: {e})") from None
+
+
+def _load_full(path: str):
+    """(arrays, meta, rows) of a full results file that passes its checks (results.validate,
+    pose.validate); rows: a driving job's metric rows per phase and seed, else None."""
+    _, meta = results.load(path)
+    kind = meta.get("experiment")
+    if kind == "reach_pose":
+        from jlearn.report import pose
+
+        arrays, meta = pose.validate(path)
+    else:
+        arrays, meta = results.validate(path)
+    rows = None
+    if kind == "drive":
+        from jlearn.drive import scenario
+        from jlearn.report import drive
+
+        try:
+            rows = scenario.phase_tables(drive_config(meta), drive.records_of(arrays),
+                                         meta["lane_widths"], meta.get("seed_ids"))
+        except results.ResultsError as e:
+            raise results.ResultsError(f"{path}: {e}") from None
+    return arrays, meta, rows
+
+
+def load_job(path: str):
+    """(arrays, meta) of one job's file in summary form (`results.summary_of`): a full file
+    is checked and summarized, a summary.npz checked (`results.load_summary`). A report reads
+    both the same way, so that its numbers do not depend on which of the two a job folder
+    holds. ResultsError names the file."""
+    if os.path.basename(path) == results.SUMMARY_FILE:
+        return results.load_summary(path)
+    return results.summary_of(*_load_full(path))
+
+
+def write_summaries(paths: Sequence[str]) -> List[str]:
+    """Write summary.npz beside every full results file at or below `paths`, from its arrays
+    (checked first); returns the summaries written."""
+    return [results.save_summary(os.path.dirname(f), *_load_full(f))
+            for f in find_results(paths) if os.path.basename(f) != results.SUMMARY_FILE]
 
 
 def load_cells(paths: Sequence[str]) -> List[Cell]:
@@ -100,7 +161,7 @@ def load_cells(paths: Sequence[str]) -> List[Cell]:
         raise ReportError("no results files given")
     cells = []
     for f in files:
-        arrays, meta = results.validate(f)
+        arrays, meta = load_job(f)
         if meta.get("experiment") != "reach":
             raise ReportError(f"{f}: a {meta.get('experiment')!r} results file, not reaching")
         learner = str(meta.get("learner") or (meta.get("config") or {}).get("learner") or "lwpr")
@@ -540,7 +601,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--n-boot", type=_positive("--n-boot"), default=10000,
                     help="bootstrap resamples (>= 1)")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--summarize", action="store_true",
+                    help=f"write {results.SUMMARY_FILE} beside every full results file at or "
+                         "below the paths, from its arrays, and write no report")
     a = ap.parse_args(argv)
+    if a.summarize:
+        try:
+            done = write_summaries(a.paths)
+        except (ReportError, results.ResultsError) as e:
+            print(f"jlearn-report: {e}", file=sys.stderr)
+            return 2
+        for p in done:
+            print(f"jlearn-report: wrote {p} ({os.path.getsize(p)} bytes)")
+        return 0
     first = a.paths[0]
     out = a.out or os.path.join(first if os.path.isdir(first) else os.path.dirname(first),
                                 "report")

@@ -30,8 +30,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from jlearn import results, stats
-from jlearn.report import (ReportError, find_results, to_markdown, write_atomically, write_csv,
-                           write_markdown)
+from jlearn.report import (ReportError, find_results, load_job, to_markdown, write_atomically,
+                           write_csv, write_markdown)
 
 EXPERIMENT = "reach_pose"
 PER_TARGET = ("moves", "probes", "pos_error", "ang_error", "true_pos_error", "true_ang_error",
@@ -142,7 +142,9 @@ def load_cells(paths: Sequence[str]) -> List[Cell]:
         raise ReportError("no results files given")
     cells = []
     for f in files:
-        arrays, meta = validate(f)
+        arrays, meta = load_job(f)
+        if meta.get("experiment") != EXPERIMENT:
+            raise ReportError(f"{f}: a {meta.get('experiment')!r} results file, not {EXPERIMENT}")
         for s, sigma in enumerate(meta["sigmas"]):
             cells.append(Cell(
                 label=meta["label"], tag=meta.get("tag", ""), method=meta["method"],
@@ -251,7 +253,7 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
                           "oracle_reached_pre": float(ro[:, max(0, k - w):k].mean()),
                           "oracle_reached_post": float(ro[:, k:].mean())})
         if c.cfg.get("singular"):
-            q6 = np.abs(a["q_final"][..., 5])
+            q6 = a["q6_final"]
             sing.append({"noise": c.noise, "sigma": c.sigma, "method": c.name,
                          "runs": s["runs"], "success": s["reached_all"],
                          "success_last": s["reached_last"], "moves": s["mean_all"],

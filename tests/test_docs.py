@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 SCANNED = [
-    ("jlearn", (".py", ".xml")),
+    ("jlearn", (".py", ".xml", ".yaml", ".md")),
     ("configs", (".yaml",)),
     ("sweeps", (".yaml", ".md")),
     ("benchmarks", (".py", ".sh")),

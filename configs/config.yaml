@@ -1,8 +1,9 @@
 # jlearn's primary config. `jlearn` with no arguments runs the chapter's reaching
 # reproduction: methods lm, naive, integrated (hybrid Jacobian), integrated_once (the earlier
 # hybrid rule) and integrated_model (the chapter as written) are the sweep axis; inside each
-# job 3 noise levels x 10 runs are vmapped into one compiled program. Jobs and the report go
-# under `out` (outputs/, git-ignored); `out=results/reach/paper` rewrites the committed copy.
+# job 3 noise levels x 10 runs are batched in one compiled program (lanes: jlearn.lanes).
+# Jobs and the report go under `out` (outputs/, git-ignored); `out=results/reach/paper`
+# rewrites the committed copy. The named sweeps (sweeps/, `jlearn -cn NAME`) extend this file.
 # _self_ comes before the groups so that a group (experiment=drive) may set hydra.* itself;
 # experiment comes last so that it may override another group (experiment=drive: lwpr=drive).
 # learner picks the learnt model (lwpr | mlp); lwpr and mlp hold each one's settings, their
@@ -60,17 +61,27 @@ hydra:
 
       What `jlearn` with no arguments does: the chapter's reaching sweep (section 4.1),
       methods lm, naive, integrated, integrated_once and integrated_model, each a job of
-      3 noise levels x 10 runs x 200 targets (vmapped, one compile per method), then a
-      report (tables, tests, figures) of exactly that sweep's jobs.
+      3 noise levels x 10 runs x 200 targets batched in one compiled program (see Lanes),
+      then a report (tables, tests, figures) of exactly that sweep's jobs. On a CPU the
+      four learning methods share one program, and compiled programs are kept beside the
+      compilation cache (jax.cache_dir), so that a later run loads them.
 
       Where outputs go: `out` (default outputs/<experiment>/<sweep_name>/, git-ignored);
       each job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;
       `default` when it has none), the report in <out>/report/. `out=DIR` writes
       elsewhere (the committed references: the commands in results/*/README.md).
 
+      Named sweeps: `jlearn -cn NAME` runs the sweep NAME from any folder (seeds_100,
+      seeds_1000, learners_reach, ablation_wrap, ablation_tol, ablation_fd_h,
+      ablation_w_cut, ablation_init_D, paper_reach, pose_precision, pose_recalibration,
+      pose_singular: sweeps/README.md); in a checkout `-cd sweeps -cn NAME` is the same.
+      `-cd DIR -cn NAME` runs DIR/NAME.yaml, a sweep of your own (`defaults: [config,
+      _self_]` extends this config, as the named sweeps do).
+
       Lanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap) or each
       in its own loop (lanes=loop); lanes=auto (default) loops for the learning methods on
-      a CPU and runs lockstep elsewhere (jlearn.lanes).
+      a CPU, the loops split over its cores (one host thread each), and runs lockstep
+      elsewhere (jlearn.lanes).
 
       Resume: rerun the same command and jobs whose results pass their checks (same
       config and code, shapes, value sanity) are skipped; a failing file is redone and
@@ -90,7 +101,7 @@ hydra:
 
       Examples:
         jlearn                                         the chapter's sweep
-        jlearn -cd sweeps -cn seeds_100                a named sweep (sweeps/README.md)
+        jlearn -cn seeds_100                           a named sweep (sweeps/README.md)
         jlearn method=naive experiment.runs=5 hydra.mode=RUN   one job
         jlearn learner=mlp                             the chapter's sweep with the online MLP
         jlearn experiment.precision=float32 arm.wrap=first      other settings

@@ -3,10 +3,11 @@ resume, locks and the report hook.
 
 `jlearn` with no arguments runs the chapter's reaching reproduction (section 4.1): methods
 lm, naive, integrated, integrated_once and integrated_model, each a Hydra job, and inside
-each job 3 noise levels x 10 runs vmapped into one compiled `reach.run_batch` call. Every job
-writes under `out` (default `outputs/<experiment>/<sweep_name>/`, git-ignored), in a folder
-named by its overrides; rerunning a command resumes there. When the sweep ends,
-`JLearnCallback` writes the report of exactly that sweep's jobs.
+each job 3 noise levels x 10 runs batched in one `reach.run_batch` call (in lockstep or a
+loop per run: jlearn.lanes). Every job writes under `out` (default
+`outputs/<experiment>/<sweep_name>/`, git-ignored), in a folder named by its overrides;
+rerunning a command resumes there. When the sweep ends, `JLearnCallback` writes the report
+of exactly that sweep's jobs. `jlearn -cn NAME` runs the named sweep sweeps/NAME.yaml.
 
 One config source: the node schemas are generated from `reach.ReachConfig` and
 `scenario.DriveConfig` (types and defaults read from their fields). The user's groups show
@@ -38,7 +39,16 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from jlearn import plain, results
 
-CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
+def packaged(name: str, pkg: str = os.path.dirname(os.path.abspath(__file__))) -> str:
+    """The folder `name` (configs, sweeps) of package folder `pkg`: pkg/<name> in an installed
+    wheel (pyproject.toml maps the top-level folders there), else the checkout's <name>/."""
+    inside = os.path.join(pkg, name)
+    return inside if os.path.isdir(inside) else os.path.join(os.path.dirname(pkg), name)
+
+
+CONFIG_DIR = packaged("configs")  # the config groups and config.yaml
+SWEEPS_DIR = packaged("sweeps")  # the named sweeps: `jlearn -cn NAME` from any folder
 RESULTS_FILE = results.RESULTS_FILE
 CONFIG_FILE = "config.yaml"
 LOCK_FILE = ".jlearn.lock"
@@ -79,7 +89,7 @@ def import_mjx() -> None:
 
 @dataclass
 class NoiseConf:
-    """Measurement noise levels, vmapped inside one job (reach-protocol.md: 0.005/0.03/0.06)."""
+    """Measurement noise levels, batched inside one job (reach-protocol.md: 0.005/0.03/0.06)."""
 
     levels: List[float] = field(default_factory=lambda: [0.005, 0.03, 0.06])
     labels: List[str] = field(default_factory=lambda: ["low", "medium", "high"])
@@ -929,8 +939,11 @@ def count_jobs(config: DictConfig) -> Optional[int]:
 
 
 def _command() -> str:
-    """What the user typed, e.g. `jlearn -cd sweeps -cn seeds_100 progress=false`."""
-    return " ".join(["jlearn"] + [shlex.quote(a) for a in sys.argv[1:]])
+    """What the user typed, e.g. `jlearn -cn seeds_100 progress=false`."""
+    args = sys.argv[1:]
+    if args[:len(SWEEPS_ARGS)] == SWEEPS_ARGS:  # put there by main
+        args = args[len(SWEEPS_ARGS):]
+    return " ".join(["jlearn"] + [shlex.quote(a) for a in args])
 
 
 class JLearnCallback(Callback):
@@ -1010,11 +1023,25 @@ class JLearnCallback(Callback):
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="config")
-def main(cfg: DictConfig) -> Dict[str, Any]:
+def hydra_main(cfg: DictConfig) -> Dict[str, Any]:
+    """The Hydra application: one job of a composed config."""
     try:
         return run_job(cfg)
     except ConfigError as e:
         raise ConfigError(str(e)) from None
+
+
+# The named sweeps' folder on the config search path (Hydra's --config-dir); a -cd of the
+# user's, later on the command line, replaces it.
+SWEEPS_ARGS = ["--config-dir", SWEEPS_DIR]
+
+
+def main() -> None:
+    """`jlearn` and `python -m jlearn`: `hydra_main` with SWEEPS_DIR on the search path, so
+    that `jlearn -cn NAME` runs the sweep NAME from any folder (in a checkout `-cd sweeps -cn
+    NAME` too)."""
+    sys.argv[1:1] = SWEEPS_ARGS
+    hydra_main()
 
 
 if __name__ == "__main__":

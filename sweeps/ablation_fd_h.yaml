@@ -1,4 +1,4 @@
-# Ablation over the finite-difference step (rad; default 0.2). Run: jlearn -cd sweeps -cn ablation_fd_h
+# Ablation over the finite-difference step (rad; default 0.2). Run: jlearn -cn ablation_fd_h
 defaults:
   - config
   - _self_

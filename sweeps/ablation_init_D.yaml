@@ -1,5 +1,5 @@
 # Ablation over LWPR's initial distance metric (normalised units; default 400).
-# Run: jlearn -cd sweeps -cn ablation_init_D
+# Run: jlearn -cn ablation_init_D
 defaults:
   - config
   - _self_

@@ -1,4 +1,4 @@
-# Ablation over the reaching tolerance (dm; default 0.15). Run: jlearn -cd sweeps -cn ablation_tol
+# Ablation over the reaching tolerance (dm; default 0.15). Run: jlearn -cn ablation_tol
 defaults:
   - config
   - _self_

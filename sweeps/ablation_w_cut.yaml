@@ -1,5 +1,5 @@
 # Ablation over w_cut, the activation that counts as "the model predicts here" (default 0.2).
-# Run: jlearn -cd sweeps -cn ablation_w_cut
+# Run: jlearn -cn ablation_w_cut
 defaults:
   - config
   - _self_

@@ -1,6 +1,6 @@
 # Ablation over joint wrapping: every joint continuous (all, the default) or joint 1 only
 # (first, the earlier protocol), naive and integrated, 100 runs per cell.
-# Run: jlearn -cd sweeps -cn ablation_wrap
+# Run: jlearn -cn ablation_wrap
 defaults:
   - config
   - _self_

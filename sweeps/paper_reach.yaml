@@ -1,5 +1,5 @@
 # The chapter's reaching sweep (what `jlearn` with no arguments runs):
-# 5 methods x 3 noise levels x 10 runs. Run: jlearn -cd sweeps -cn paper_reach
+# 5 methods x 3 noise levels x 10 runs. Run: jlearn -cn paper_reach
 defaults:
   - config
   - _self_

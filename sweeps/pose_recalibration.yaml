@@ -1,6 +1,6 @@
 # Pose study (b), self-recalibration: at target 40 (of 80) the tool grows from 0.10 m to
 # 0.15 m beyond the flange (experiment.change=tool; link4 etc. for a link length). lm, naive,
-# integrated, medium noise x 10 runs. Run: jlearn -cd sweeps -cn pose_recalibration
+# integrated, medium noise x 10 runs. Run: jlearn -cn pose_recalibration
 defaults:
   - config
   - override experiment: reach_pose

@@ -1,5 +1,5 @@
-# The 100-run sweep: 5 methods x 3 noise levels x 100 runs (CPU, vmapped; fixes the sign of
-# the naive/integrated difference that 10 runs leave open). Run: jlearn -cd sweeps -cn seeds_100
+# The 100-run sweep: 5 methods x 3 noise levels x 100 runs (CPU; fixes the sign of
+# the naive/integrated difference that 10 runs leave open). Run: jlearn -cn seeds_100
 defaults:
   - config
   - _self_

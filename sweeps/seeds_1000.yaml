@@ -1,5 +1,5 @@
 # 1000 runs per (method, noise level), meant for a GPU (JAX picks the platform).
-# Run: jlearn -cd sweeps -cn seeds_1000   (add hydra/launcher=slurm_gpu for a Slurm cluster)
+# Run: jlearn -cn seeds_1000   (add hydra/launcher=slurm_gpu for a Slurm cluster)
 defaults:
   - config
   - _self_

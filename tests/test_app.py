@@ -22,7 +22,7 @@ from jlearn import app, results
 reach = pytest.importorskip("jlearn.reach")
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
-SWEEPS = os.path.join(ROOT, "sweeps")
+SWEEPS = app.SWEEPS_DIR
 GROUPS = ("experiment", "arm", "method", "noise", "lwpr", "learner", "world")
 TINY = ["experiment.cluster_angles=[100,190]", "experiment.n_per_cluster=2",
         "experiment.max_moves=10", "experiment.runs=2", "progress=false"]
@@ -312,6 +312,9 @@ def test_help_describes_jlearn_and_hides_schemas():
         for opt in _options(group):
             if not opt.endswith("_schema"):
                 assert opt in out, (group, opt)
+    assert "jlearn -cn NAME" in out  # and every named sweep
+    for sweep in (f[:-5] for f in os.listdir(SWEEPS) if f.endswith(".yaml")):
+        assert sweep in out, sweep
 
 
 def test_import_mjx_drops_only_the_missing_warp_lines(capsys):

@@ -42,6 +42,9 @@ def _args(argv=None):
                     help="drawn worlds built for --world random (repeated over the cars)")
     ap.add_argument("--learner", nargs="+", choices=("lwpr", "mlp"), default=["lwpr"],
                     help="learners to time")
+    ap.add_argument("--gist-steps", default="default",
+                    help="Gist sample steps per scale, e.g. 2,2,4,4; 'none' for every pixel "
+                         "(default: DriveConfig's)")
     ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
     ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")
     ap.add_argument("--batch-frames", type=int, default=4, help="frames per timed call, vmapped cars")
@@ -90,13 +93,23 @@ def timed(fn, repeats):
     return np.array(wall), np.array(cpu)
 
 
-def setup(k: int, max_rfs, learner_name: str = "lwpr"):
+def gist_config(steps: str):
+    """The GistConfig of --gist-steps (None: DriveConfig's)."""
+    if steps == "default":
+        return None
+    return gist.GistConfig(sample_steps=None if steps == "none" else tuple(
+        int(v) for v in steps.split(",")))
+
+
+def setup(k: int, max_rfs, learner_name: str = "lwpr", gcfg=None):
     """World, a PCA basis from 300 teacher frames and a model trained on them
     (the scenario's learner config `lc`), the target being the car's heading
     change per frame (the steering it executed), so that LWPR's RFs take part
     in updates and grow projections as the scenario's do (they set the cost of
     an update) and the network's window holds 300 samples."""
     kw = {} if max_rfs is None else {"max_rfs": max_rfs}
+    if gcfg is not None:
+        kw["gist"] = gcfg
     cfg = DriveConfig(pca_dim=k, phases=(Phase("bench", laps=1.0, demo_corners=1000),), chunk=30,
                       pca_laps=0.5, learner=learner_name, **kw)
     worlds = scenario.make_worlds(cfg)
@@ -128,29 +141,55 @@ def carry_for(cfg, w, ls, key):
     return scenario.phase_carry(cfg, cfg.phases[0], w, pose, ls, key)
 
 
-def components(cfg, lcfg, w, per, ls, repeats):
-    """ms per call of each stage alone (jitted), one car."""
-    pose = track.pose_at(w.trk, 1.0)
-    img = jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))(pose)
-    g = jax.jit(lambda i: gist.gist(cfg.gist, i))(img)
-    z = pca.project(per.pca, g)
-    y = jnp.zeros((1,))
-    f_render = jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p))
+def components(cfg, lc, w, per, ls, repeats):
+    """ms per call of each step of `scenario.frame` alone (jitted), one car, in the
+    frame's order: render, Gist, PCA, learner predict, readiness, update, teacher,
+    track location with the corner count, operator, car."""
+    f = scenario._float()
+    c = carry_for(cfg, w, ls, jax.random.PRNGKey(1))
+    pose = car.pose(c.car)
+    view = w.view
+    f_render = jax.jit(lambda p: camera.render(cfg.camera, w.image, w.meta, p, view=view))
+    img = f_render(pose)
     f_gist = jax.jit(lambda i: gist.gist(cfg.gist, i))
+    g = f_gist(img)
     f_pca = jax.jit(lambda gg: pca.project(per.pca, gg))
-    f_pred = jax.jit(lambda s, x: lwpr.predict(lcfg, s, x, cfg.pred_cutoff))
-    f_upd = jax.jit(lambda s, x: lwpr.update(lcfg, s, x, y, execution=scenario.LWPR_EXECUTION))
+    z = f_pca(g)
+    y = jnp.zeros((1,), f)
+    f_pred = jax.jit(lambda s, x: learner.predict(lc, s, x))
+    f_ready = jax.jit(lambda s, x: learner.readiness(lc, s, x))
+    f_upd = jax.jit(lambda s, x: learner.update(lc, s, x, y)[0])
+    f_teach = jax.jit(lambda ts, cs, k: scenario.teacher.step(cfg.teacher, ts, w.trk, cs, k,
+                                                              noise_std=w.noise_std))
+
+    def where(cc):
+        ct, s_, _ = track.locate(w.trk, car.pose(cc.car)[:2])
+        prog = cc.progress + scenario._wrap(s_ - cc.s_prev, w.trk.length)
+        return ct, scenario.corners_done(w, cc.s0, prog)
+
+    f_where = jax.jit(where)
+    ct, corners = f_where(c)
+    f_op = jax.jit(lambda st, ct_, dn: scenario.operator.step(
+        cfg.operator, st, cross_track=ct_, half_lane=w.trk.half_width, dt=cfg.dt,
+        demo_done=dn, is_ready=jnp.asarray(True)))
+    f_car = jax.jit(lambda cs, u: car.step(cfg.car, cs, u))
+    u = jnp.asarray(0.1, f)
     stages = {
         "render": lambda: f_render(pose),
         "gist": lambda: f_gist(img),
         "pca project": lambda: f_pca(g),
-        "lwpr predict": lambda: f_pred(ls, z),
-        "lwpr update": lambda: f_upd(ls, z),
+        "learner predict": lambda: f_pred(ls, z),
+        "learner readiness": lambda: f_ready(ls, z),
+        "learner update (manual frames)": lambda: f_upd(ls, z),
+        "teacher": lambda: f_teach(c.teacher, c.car, c.key),
+        "track locate + corners": lambda: f_where(c),
+        "operator": lambda: f_op(c.op, ct, corners >= 0),
+        "car": lambda: f_car(c.car, u),
     }
     out = {}
     for name, fn in stages.items():
-        wall, cpu = timed(fn, max(repeats * 4, 20))
-        out[name] = (np.median(wall) * 1e3, np.median(cpu) * 1e3)
+        wall, cpu = timed(fn, max(repeats * 10, 50))
+        out[name] = (np.min(wall) * 1e3, np.median(cpu) * 1e3)
     return out
 
 
@@ -161,7 +200,7 @@ def main(a):
     max_gb = a.max_gb if a.max_gb is not None else (0.6 * total_gb if platform_name == "cpu" else 1e9)
     rows, comp_rows, notes, models = [], [], [], []
     for k, lname in itertools.product(a.pca, a.learner):
-        cfg, lcfg, lc, w, per, ls = setup(k, a.max_rfs, lname)
+        cfg, lcfg, lc, w, per, ls = setup(k, a.max_rfs, lname, gist_config(a.gist_steps))
         if lname == "lwpr":
             act = np.asarray(ls.rfs.active)
             used = np.bincount(np.asarray(ls.rfs.n_reg)[act])
@@ -174,9 +213,11 @@ def main(a):
                           f"{lc.ensemble}, window {lc.window} ({int(learner.size(lc, ls))} "
                           f"samples held), {lc.steps_per_sample} steps of batch {lc.batch} a sample")
         state_gb = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(ls)) / 2**30
-        if 1 in a.cars and lname == "lwpr" and a.world == "chapter":
-            for name, (wm, cm) in components(cfg, lcfg, w, per, ls, a.repeats).items():
-                comp_rows.append((k, name, wm, cm))
+        if 1 in a.cars and lname == "lwpr":
+            wc = w if a.world == "chapter" else jax.tree_util.tree_map(
+                lambda x: x[0], drawn(cfg, 1, 1)[0])
+            for name, (wm, cm) in components(cfg, lc, wc, per, ls, a.repeats).items():
+                comp_rows.append((k, a.world, name, wm, cm))
         for B in a.cars:
             tex_gb = 0.0
             if a.world == "random":
@@ -231,7 +272,8 @@ def main(a):
         + (", XLA single-threaded" if a.cores == 1 else ""),
         f"- worlds: {'each car its own drawn world (world=random, ' + str(a.distinct) + ' distinct, repeated), run_chunk_worlds' if a.world == 'random' else 'the chapter world shared by the cars'}",
         f"- jax {jax.__version__}, dtype {jnp.zeros(()).dtype}, camera {cfg.camera.size} x "
-        f"{cfg.camera.size}, Gist {gist.n_features(cfg.gist)} features, LWPR max_rfs "
+        f"{cfg.camera.size}, Gist {gist.n_features(cfg.gist)} features (sample steps "
+        f"{cfg.gist.sample_steps}), LWPR max_rfs "
         f"{lcfg.max_rfs}, max_proj {lcfg.max_proj}, diag_only",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
         f"load average at end: {load}",
@@ -252,10 +294,17 @@ def main(a):
         lines.append(f"| {k} | {lname} | {B} | {kind} | {n} | {wm:.2f} | {wmin:.2f} | {cm:.2f} "
                      f"| {fps:.0f} |")
     if comp_rows:
-        lines += ["", "Stages alone (one car, each jitted on its own; median ms per call):", "",
-                  "| PCA dims | stage | wall ms | CPU ms |", "|---:|---|---:|---:|"]
-        for k, name, wm, cm in comp_rows:
-            lines.append(f"| {k} | {name} | {wm:.2f} | {cm:.2f} |")
+        lines += ["", "Steps of one frame alone (one car, each jitted on its own; wall: the "
+                  "fastest call, CPU: the median; share: of the steps' wall sum, the update "
+                  "counted as on a manual frame):", "",
+                  "| PCA dims | world | step | wall ms | CPU ms | share |",
+                  "|---:|---|---|---:|---:|---:|"]
+        total = {}
+        for k, wname, name, wm, cm in comp_rows:
+            total[k] = total.get(k, 0.0) + wm
+        for k, wname, name, wm, cm in comp_rows:
+            lines.append(f"| {k} | {wname} | {name} | {wm:.3f} | {cm:.3f} | "
+                         f"{100 * wm / total[k]:.0f} % |")
     if notes:
         lines += [""] + [f"- {n}" for n in notes]
     text = "\n".join(lines) + "\n"

@@ -42,6 +42,8 @@ __all__ = [
     "prefilter_kernel",
     "pooling_weights",
     "resize_matrix",
+    "sample_points",
+    "sampled_pooling_weights",
     "n_features",
     "feature_index",
     "prefilter",
@@ -79,6 +81,17 @@ class GistConfig:
         another (``lax.map``) instead of as one batch: the same features,
         and on a CPU core about 2.5x cheaper per frame at 64 frames, whose
         batched spectra no longer fit in cache. Leave False on a GPU.
+    sample_steps: None (every pixel, the original Gist) or one step d per
+        scale: that scale's response is evaluated at the centres of d x d
+        pixel blocks only (``sample_points``), exactly, by an inverse DFT
+        of size fft_size / d of the filtered spectrum folded onto that grid
+        (``_gist_sampled``), and the channels average those samples. The
+        Gaussian channels (sigma 12 px) are far smoother than the coarse
+        scales' magnitudes, so few samples give nearly the same average:
+        (2, 2, 4, 4) moves the default features by at most 4 % of a
+        scale's largest (scale 0) and 0.2-0.4 % (scales 1-3) on camera
+        frames of the chapter's track, at a third of the cost. Each d must
+        divide image_size and pad.
     """
 
     image_size: int = 128
@@ -96,8 +109,11 @@ class GistConfig:
     normalize: bool = True
     filter_chunk: int = 1
     vmap_sequential: bool = False
+    sample_steps: tuple | None = None
 
     def __post_init__(self):
+        if isinstance(self.sample_steps, list):
+            object.__setattr__(self, "sample_steps", tuple(self.sample_steps))
         def bad(name, why):
             raise ValueError(f"GistConfig.{name}={getattr(self, name)!r}: {why}")
 
@@ -134,6 +150,22 @@ class GistConfig:
                 bad(name, "must be a bool")
         if self.filter_chunk < 1 or self.n_filters % self.filter_chunk:
             bad("filter_chunk", f"must be a positive divisor of n_scales * n_orientations = {self.n_filters}")
+        if self.sample_steps is not None:
+            st = self.sample_steps
+            if not (isinstance(st, tuple) and len(st) == self.n_scales
+                    and all(isinstance(d, (int, np.integer)) and not isinstance(d, bool)
+                            and d >= 1 for d in st)):
+                bad("sample_steps", f"must be None or {self.n_scales} ints >= 1 (one per scale)")
+            for d in st:
+                if self.image_size % d or self.pad % d:
+                    bad("sample_steps", f"step {d} must divide image_size={self.image_size} "
+                                        f"and pad={self.pad}")
+
+    @property
+    def steps(self) -> tuple:
+        """The sample step of each scale (1 everywhere when sample_steps is None)."""
+        return (1,) * self.n_scales if self.sample_steps is None else tuple(
+            int(d) for d in self.sample_steps)
 
     @property
     def n_filters(self) -> int:
@@ -239,6 +271,31 @@ def pooling_weights(cfg: GistConfig) -> np.ndarray:
     c = (np.arange(cfg.n_blocks) + 0.5) * s / cfg.n_blocks
     w = np.exp(-0.5 * ((p[:, None] - c[None, :]) / cfg.channel_sigma) ** 2)
     return _freeze(w / w.sum(axis=0, keepdims=True))
+
+
+def sample_points(cfg: GistConfig, d: int) -> np.ndarray:
+    """Coordinates (px, pixel p centred at p + 1/2) of the samples of a scale of step d
+    along one axis: the centres of the d-pixel blocks, d a + d / 2, a = 0 .. image_size / d - 1."""
+    return np.arange(0, cfg.image_size, d) + d / 2.0
+
+
+@functools.lru_cache(maxsize=64)
+def sampled_pooling_weights(cfg: GistConfig, d: int) -> np.ndarray:
+    """``pooling_weights`` evaluated at ``sample_points`` (image_size / d, n_blocks),
+    columns normalised to one; d = 1 gives ``pooling_weights``."""
+    p = sample_points(cfg, d)
+    c = (np.arange(cfg.n_blocks) + 0.5) * cfg.image_size / cfg.n_blocks
+    w = np.exp(-0.5 * ((p[:, None] - c[None, :]) / cfg.channel_sigma) ** 2)
+    return _freeze(w / w.sum(axis=0, keepdims=True))
+
+
+@functools.lru_cache(maxsize=64)
+def _sample_ramp(cfg: GistConfig, d: int) -> np.ndarray:
+    """exp(2 pi i k y0 / n) over the signed frequencies k of the n = fft_size grid, y0 =
+    pad + (d - 1) / 2 the first sample in padded pixel coordinates (complex128)."""
+    n = cfg.fft_size
+    k = np.fft.fftfreq(n, 1.0 / n)
+    return _freeze(np.exp(2j * np.pi * k * (cfg.pad + (d - 1) / 2.0) / n))
 
 
 @functools.lru_cache(maxsize=64)
@@ -348,7 +405,11 @@ def gist(cfg: GistConfig, img):
         raise ValueError(f"gist: expected a grey image (H, W), got shape {x.shape}")
     if cfg.vmap_sequential:
         return _sequential(cfg)(x)
-    return _gist(cfg, x)
+    return _one(cfg, x)
+
+
+def _one(cfg: GistConfig, x):
+    return _gist(cfg, x) if cfg.sample_steps is None else _gist_sampled(cfg, x)
 
 
 @functools.lru_cache(maxsize=16)
@@ -357,7 +418,7 @@ def _sequential(cfg: GistConfig):
 
     @jax.custom_batching.custom_vmap
     def one(x):
-        return _gist(cfg, x)
+        return _one(cfg, x)
 
     @one.def_vmap
     def _rule(axis_size, in_batched, x):
@@ -388,6 +449,70 @@ def _gist(cfg: GistConfig, x):
 
     mag = jax.lax.map(chunk, bank).reshape(cfg.n_filters, s, s)
     return jnp.einsum("yk,fyl->fkl", wp, mag @ wp).reshape(-1)
+
+
+FOLD_TINY = 1e-9  # transfer-function blocks below this share of the largest are skipped
+
+
+@functools.lru_cache(maxsize=64)
+def _fold_blocks(cfg: GistConfig, scale: int, d: int) -> tuple:
+    """The (row, column) blocks of m = fft_size / d frequencies (FFT order) in which some
+    transfer function of `scale` exceeds FOLD_TINY of the bank's largest value: the
+    others add nothing above float rounding to the fold (the coarse scales' pass bands
+    are small discs round the origin)."""
+    n, m = cfg.fft_size, cfg.fft_size // d
+    g = filter_bank(cfg).reshape(cfg.n_scales, cfg.n_orientations, n, n)[scale]
+    top = FOLD_TINY * float(g.max())
+    return tuple((q, t) for q in range(d) for t in range(d)
+                 if g[:, q * m:(q + 1) * m, t * m:(t + 1) * m].max() > top)
+
+
+def _gist_sampled(cfg: GistConfig, x):
+    """``gist`` of one (H, W) image with cfg.sample_steps (see GistConfig).
+
+    A scale of step d evaluates r = ifft2(spec G) at the block centres y0 + d a,
+    y0 = pad + (d - 1) / 2, a = 0 .. image_size / d - 1 (each axis). With m = n / d,
+    r(y0 + d a) = (1 / n^2) sum_k P_k exp(2 pi i k y0 / n) exp(2 pi i k a / m),
+    P = spec G, k the signed frequency: the m-point inverse DFT of the spectrum
+    times the ramp exp(2 pi i k y0 / n), folded onto k mod m (summed over the d
+    blocks of m frequencies), times m^2 / n^2. The ramp multiplies the spectrum
+    once per distinct step; the fold sums the real and imaginary parts separately
+    (real bank) over the blocks of ``_fold_blocks``, as slices (a reshape and sum
+    runs 3x slower on a CPU core). Channels: ``sampled_pooling_weights``.
+    """
+    dtype = _float_dtype(x)
+    x = _resize(cfg, x.astype(dtype))
+    if cfg.normalize:
+        x = _normalize(x)
+    x = prefilter(cfg, x)
+    p, s, n, no = cfg.pad, cfg.image_size, cfg.fft_size, cfg.n_orientations
+    spec = jnp.fft.fft2(jnp.pad(x, p, mode="symmetric"))
+    bank = filter_bank(cfg).reshape(cfg.n_scales, no, n, n)
+    shifted = {}
+    out = []
+    for i, d in enumerate(cfg.steps):
+        if d not in shifted:
+            ramp = _sample_ramp(cfg, d)
+            sp = spec * jnp.asarray(np.outer(ramp, ramp), spec.dtype)
+            shifted[d] = (sp.real, sp.imag)
+        re, im = shifted[d]
+        m, k = n // d, s // d
+        g = jnp.asarray(bank[i], dtype)
+        blocks = _fold_blocks(cfg, i, d)
+
+        def fold(a):
+            acc = None
+            for q, t in blocks:
+                rows, cols = slice(q * m, (q + 1) * m), slice(t * m, (t + 1) * m)
+                term = a[None, rows, cols] * g[:, rows, cols]
+                acc = term if acc is None else acc + term
+            return acc
+
+        r = jnp.fft.ifft2(jax.lax.complex(fold(re), fold(im)))[:, :k, :k]
+        mag = jnp.sqrt(r.real * r.real + r.imag * r.imag) * (1.0 / (d * d))
+        wp = jnp.asarray(sampled_pooling_weights(cfg, d), dtype)
+        out.append(jnp.einsum("yk,fyl->fkl", wp, mag @ wp))
+    return jnp.concatenate(out).reshape(-1)
 
 
 # ----------------------------------------------------------------------------
@@ -455,9 +580,30 @@ def gist_cv(cfg: GistConfig, img: np.ndarray, dtype=np.float64) -> np.ndarray:
     bank = filter_bank(cfg).astype(dtype)
     wp = pooling_weights(cfg)
     out = np.empty((cfg.n_filters, cfg.n_blocks, cfg.n_blocks))
+    if cfg.sample_steps is not None:
+        _sampled_cv(cfg, spec, bank, out)
+        return out.reshape(-1).astype(dtype)
     for f in range(cfg.n_filters):
         r = cv2.idft(spec * bank[f][..., None], flags=cv2.DFT_SCALE | cv2.DFT_COMPLEX_OUTPUT)
         r = r[p : p + s, p : p + s]
         mag = cv2.magnitude(np.ascontiguousarray(r[..., 0]), np.ascontiguousarray(r[..., 1]))
         out[f] = wp.T @ mag @ wp
     return out.reshape(-1).astype(dtype)
+
+
+def _sampled_cv(cfg: GistConfig, spec: np.ndarray, bank: np.ndarray, out: np.ndarray) -> None:
+    """Channel averages of cfg.sample_steps into out (n_filters, n_blocks, n_blocks):
+    the response at each scale's sample points by the inverse DFT summed directly,
+    r(y, x) = (1 / n^2) sum_k P_k exp(2 pi i (k_y y + k_x x) / n), k signed, as matrix
+    products (float64)."""
+    n, p = cfg.fft_size, cfg.pad
+    k = np.fft.fftfreq(n, 1.0 / n)
+    sp = spec[..., 0].astype(np.float64) + 1j * spec[..., 1]
+    for i, d in enumerate(cfg.steps):
+        y = p - 0.5 + sample_points(cfg, d)  # padded pixel index of each sample
+        e = np.exp(2j * np.pi * np.outer(y, k) / n)
+        w = sampled_pooling_weights(cfg, d)
+        for j in range(cfg.n_orientations):
+            f = i * cfg.n_orientations + j
+            r = e @ (sp * bank[f]) @ e.T / n**2
+            out[f] = w.T @ np.abs(r) @ w

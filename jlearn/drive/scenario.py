@@ -150,6 +150,10 @@ def drive_mlp(n_in: int = 32) -> mlp.MLPConfig:
     return mlp.MLPConfig(n_in=n_in, n_out=1)
 
 
+# The Gist's sample steps per scale (gist.GistConfig.sample_steps): the driving loop's
+# features from a third of the arithmetic of every pixel's, within 4 % of them.
+GIST_STEPS = (2, 2, 4, 4)
+
 # The wide RFs here overlap: ~80% of them take part in an update, where
 # computing every slot beats gathering them.
 LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
@@ -184,7 +188,8 @@ class DriveConfig:
     car: car.CarConfig = dataclasses.field(default_factory=car.CarConfig)
     camera: camera.CameraConfig = dataclasses.field(default_factory=camera.CameraConfig)
     teacher: teacher.TeacherConfig = dataclasses.field(default_factory=teacher.TeacherConfig)
-    gist: _gist.GistConfig = dataclasses.field(default_factory=_gist.GistConfig)
+    gist: _gist.GistConfig = dataclasses.field(default_factory=lambda: _gist.GistConfig(
+        sample_steps=GIST_STEPS))
     operator: OperatorConfig = dataclasses.field(default_factory=OperatorConfig)
     pca_dim: int = 32
     pca_laps: float = 1.0

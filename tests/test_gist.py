@@ -193,6 +193,41 @@ def test_filter_chunk_same_features(images, gist_images):
     np.testing.assert_allclose(np.asarray(GIST(cfg, jnp.asarray(images[0]))), gist_images[0], rtol=1e-10)
 
 
+STEPS = gist.GistConfig(sample_steps=(2, 2, 4, 4))
+
+
+def test_sampled_matches_direct_dft(images):
+    """Sampled scales (folded inverse DFTs) against the inverse DFT summed directly at the
+    block centres (gist_cv), float64."""
+    for im in images[1:]:
+        f = np.asarray(GIST(STEPS, jnp.asarray(im)))
+        ref = gist.gist_cv(STEPS, im)
+        np.testing.assert_allclose(f, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
+
+
+def test_sampled_step_one_is_every_pixel(images, gist_images):
+    cfg = gist.GistConfig(sample_steps=(1, 1, 1, 1))
+    np.testing.assert_allclose(np.asarray(GIST(cfg, jnp.asarray(images[1]))), gist_images[1],
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_sampled_close_to_every_pixel(images, gist_images):
+    """Block-centre samples average to nearly the every-pixel channels: within 5 % of each
+    scale's largest feature, and within 1 % at the coarse scales (steps 4)."""
+    for im, full in zip(images[1:], gist_images[1:]):
+        f = np.asarray(GIST(STEPS, jnp.asarray(im))).reshape(CFG.n_scales, -1)
+        full = full.reshape(CFG.n_scales, -1)
+        err = np.abs(f - full).max(axis=1) / np.abs(full).max(axis=1)
+        assert err.max() < 0.05 and err[2:].max() < 0.01, err
+
+
+def test_sampled_vmap_sequential(gratings):
+    seq = gist.GistConfig(sample_steps=(2, 2, 4, 4), vmap_sequential=True)
+    out = jax.jit(jax.vmap(lambda im: gist.gist(seq, im)))(jnp.asarray(gratings[:2]))
+    one = [np.asarray(GIST(STEPS, jnp.asarray(g))) for g in gratings[:2]]
+    np.testing.assert_allclose(out, one, rtol=1e-9, atol=1e-13)
+
+
 def test_input_types():
     im = (np.random.default_rng(3).random((S, S)) * 255).astype(np.uint8)
     with jax.enable_x64(False):
@@ -237,6 +272,9 @@ def test_resize_matrix_matches_cv2(n_in, n_out):
         ("normalize", 1),
         ("filter_chunk", 5),
         ("vmap_sequential", 1),
+        ("sample_steps", (2, 2)),
+        ("sample_steps", (3, 1, 1, 1)),
+        ("sample_steps", (0, 1, 1, 1)),
     ],
 )
 def test_bad_config_raises(field, value):

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import pdist
 
+from jlearn import gist
 from jlearn.drive import metrics, operator, scenario, track
 from jlearn.drive.operator import AUTONOMOUS as A
 from jlearn.drive.operator import CORRECTION as C
@@ -259,8 +260,9 @@ def test_bad_seed_count_raises():
 # The online loop end to end (float32, small track)
 # --------------------------------------------------------------------------
 
+# every pixel's Gist (sample_steps None), whose numbers SMALL_ROWS_LWPR holds
 SMALL = DriveConfig(
-    layout="small",
+    layout="small", gist=gist.GistConfig(),
     phases=(Phase("demo", laps=2.5, demo_corners=6), Phase("alone", laps=1.2, learn=False)),
 )
 

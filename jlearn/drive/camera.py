@@ -168,11 +168,12 @@ def render(cam: CameraConfig, ground_image, ground_meta, pose, view: View | None
     samples averaged per pixel. Pure and jittable; vmap over ``pose`` to render many
     cars from one shared texture, or over (texture, meta, pose, view) for many worlds.
     ``view`` (traced): mounting jitter, then :func:`lighting` of the averaged frame;
-    None renders the config's camera as it is.
+    None renders the config's camera as it is. An integer texture (the drawn worlds'
+    uint8) is read as it is stored and only the taps are converted, so a frame touches
+    4 x size^2 texels of it, never the whole texture.
     """
     img = jnp.asarray(ground_image)
     dtype = img.dtype if jnp.issubdtype(img.dtype, jnp.floating) else jnp.float32
-    img = img.astype(dtype)
     hgt, wid = img.shape
     pose = jnp.asarray(pose, dtype) if not isinstance(pose, tuple) else jnp.stack(
         [jnp.asarray(p, dtype) for p in pose])
@@ -198,7 +199,7 @@ def render(cam: CameraConfig, ground_image, ground_meta, pose, view: View | None
     def tap(du, dv):
         uu, vv = u0 + du, v0 + dv
         inside = (uu >= 0) & (uu < wid) & (vv >= 0) & (vv < hgt)
-        val = flat[jnp.clip(vv, 0, hgt - 1) * wid + jnp.clip(uu, 0, wid - 1)]
+        val = flat[jnp.clip(vv, 0, hgt - 1) * wid + jnp.clip(uu, 0, wid - 1)].astype(dtype)
         return jnp.where(inside, val, fill)
 
     out = ((1 - fu) * (1 - fv) * tap(0, 0) + fu * (1 - fv) * tap(1, 0)

@@ -17,9 +17,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from jlearn import app, results
-
-reach = pytest.importorskip("jlearn.reach")
+from jlearn import app, reach, results
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
 SWEEPS = app.SWEEPS_DIR

@@ -12,8 +12,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from jlearn import app, results
+from jlearn.drive import scenario
 
-scenario = pytest.importorskip("jlearn.drive.scenario")
 ROOT = os.path.dirname(app.CONFIG_DIR)
 
 

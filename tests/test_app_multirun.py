@@ -20,8 +20,6 @@ JOB = "experiment.cluster_angles=[100,190],experiment.max_moves=10,experiment.n_
       "experiment.runs=2,method={}"
 FIELDS = results.REACH_FIELDS + ("keys",)
 
-pytest.importorskip("jlearn.reach")
-
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):

@@ -13,6 +13,11 @@ GIST = jax.jit(gist.gist, static_argnums=0)
 S = CFG.image_size
 
 
+# float64 against OpenCV in float64: per-feature relative errors of 3e-14 to 4.2e-14 measured
+# (four images, two sizes, two configs); the bound keeps a margin of 20x.
+F64_TOL = 1e-12
+
+
 def _rel(a, b):
     """Per-feature relative error."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -67,7 +72,7 @@ def test_matches_opencv_float64(images, gist_images):
     for im, f in zip(images, gist_images):
         ref = gist.gist_cv(CFG, im)
         assert f.shape == ref.shape == (2048,)
-        assert _rel(f, ref) < 1e-3
+        assert _rel(f, ref) < F64_TOL
 
 
 @pytest.mark.parametrize("shape", [(256, 192), (90, 100)])
@@ -76,7 +81,7 @@ def test_matches_opencv_resized(shape):
     rng = np.random.default_rng(1)
     im = cv2.GaussianBlur(rng.random(shape) * 255, (0, 0), 1.5)
     f = np.asarray(GIST(CFG, jnp.asarray(im)))
-    assert _rel(f, gist.gist_cv(CFG, im)) < 1e-3
+    assert _rel(f, gist.gist_cv(CFG, im)) < F64_TOL
 
 
 def test_matches_opencv_other_config():
@@ -85,15 +90,15 @@ def test_matches_opencv_other_config():
     im = _structured(48)
     f = np.asarray(GIST(cfg, jnp.asarray(im)))
     assert f.shape == (3 * 6 * 16,) == (gist.n_features(cfg),)
-    assert _rel(f, gist.gist_cv(cfg, im)) < 1e-3
+    assert _rel(f, gist.gist_cv(cfg, im)) < F64_TOL
 
 
 def test_matches_opencv_float32(images):
     with jax.enable_x64(False):
         f = np.asarray(GIST(CFG, jnp.asarray(images[1], jnp.float32)))
         assert f.dtype == np.float32
-    assert _rel(f, gist.gist_cv(CFG, images[1])) < 1e-4
-    assert _rel(gist.gist_cv(CFG, images[1], np.float32), gist.gist_cv(CFG, images[1])) < 1e-4
+    assert _rel(f, gist.gist_cv(CFG, images[1])) < 1e-4  # measured 1.7e-5
+    assert _rel(gist.gist_cv(CFG, images[1], np.float32), gist.gist_cv(CFG, images[1])) < 1e-4  # 3.4e-5
 
 
 def test_gabor_selectivity(gist_gratings):

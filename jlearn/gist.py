@@ -338,6 +338,11 @@ def resize_matrix(n_in: int, n_out: int) -> np.ndarray:
 # JAX
 
 
+# Float32 products at full precision: a GPU's default (TF32, 10 mantissa bits) moved the
+# features 3.5e-2 away from gist_cv's.
+HIGHEST = jax.lax.Precision.HIGHEST
+
+
 def _float_dtype(x):
     return x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.float32
 
@@ -346,9 +351,9 @@ def _resize(cfg: GistConfig, x):
     h, w = x.shape
     s = cfg.image_size
     if h != s:
-        x = jnp.asarray(resize_matrix(h, s), x.dtype) @ x
+        x = jnp.matmul(jnp.asarray(resize_matrix(h, s), x.dtype), x, precision=HIGHEST)
     if w != s:
-        x = x @ jnp.asarray(resize_matrix(w, s).T, x.dtype)
+        x = jnp.matmul(x, jnp.asarray(resize_matrix(w, s).T, x.dtype), precision=HIGHEST)
     return x
 
 
@@ -377,8 +382,11 @@ def prefilter(cfg: GistConfig, img):
     x = jnp.log(x + 1.0)
     x = jnp.pad(x, ((w, n - s - w), (w, n - s - w)), mode="symmetric")
     k = jnp.asarray(_prefilter_matrix(cfg), x.dtype)
-    out = x - k @ x @ k.T
-    localstd = jnp.sqrt(jnp.abs(k @ (out * out) @ k.T))
+    def lowpass(a):  # K a K^T
+        return jnp.matmul(jnp.matmul(k, a, precision=HIGHEST), k.T, precision=HIGHEST)
+
+    out = x - lowpass(x)
+    localstd = jnp.sqrt(jnp.abs(lowpass(out * out)))
     out = out / (0.2 + localstd)
     return out[w : w + s, w : w + s]
 
@@ -448,7 +456,8 @@ def _gist(cfg: GistConfig, x):
         return jnp.sqrt(r.real * r.real + r.imag * r.imag)
 
     mag = jax.lax.map(chunk, bank).reshape(cfg.n_filters, s, s)
-    return jnp.einsum("yk,fyl->fkl", wp, mag @ wp).reshape(-1)
+    pooled = jnp.matmul(mag, wp, precision=HIGHEST)
+    return jnp.einsum("yk,fyl->fkl", wp, pooled, precision=HIGHEST).reshape(-1)
 
 
 FOLD_TINY = 1e-9  # transfer-function blocks below this share of the largest are skipped

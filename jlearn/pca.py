@@ -16,6 +16,9 @@ import jax.numpy as jnp
 
 __all__ = ["PCA", "fit", "project", "reconstruct"]
 
+# Products in full float32 precision (a GPU's default is TF32, 10 mantissa bits).
+HIGHEST = jax.lax.Precision.HIGHEST
+
 
 class PCA(NamedTuple):
     """mean (D,), components (k, D) orthonormal rows, variances (k,) descending."""
@@ -52,7 +55,7 @@ def fit(X, k: int, mask=None) -> PCA:
             raise ValueError(f"pca.fit: mask shape {mask.shape} != (N,) = ({n},)")
         w = jnp.where(mask, 1.0, 0.0).astype(X.dtype)
     count = jnp.sum(w)
-    mean = (w @ X) / count
+    mean = jnp.matmul(w, X, precision=HIGHEST) / count
     xc = jnp.where(w[:, None] > 0, X - mean, 0.0)
     _, s, vt = jnp.linalg.svd(xc, full_matrices=False)
     comps = vt[:k]
@@ -63,9 +66,9 @@ def fit(X, k: int, mask=None) -> PCA:
 
 def project(p: PCA, x):
     """z = components (x - mean): (D,) -> (k,)."""
-    return p.components @ (x - p.mean)
+    return jnp.matmul(p.components, x - p.mean, precision=HIGHEST)
 
 
 def reconstruct(p: PCA, z):
     """x_hat = mean + components^T z: (k,) -> (D,)."""
-    return p.mean + z @ p.components
+    return p.mean + jnp.matmul(z, p.components, precision=HIGHEST)

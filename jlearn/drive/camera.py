@@ -17,6 +17,7 @@ import math
 from typing import NamedTuple
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -97,6 +98,16 @@ def lighting(view: View, img, xp=jnp):
     return xp.clip(y, 0.0, 255.0)
 
 
+# Float32 products at full precision: a GPU's default (TF32, 10 mantissa bits) moves texture
+# coordinates of about 1000 px by a pixel and the grey levels by several.
+HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _mm(xp, a, b):
+    """a @ b; with xp = jnp at HIGHEST precision (NumPy computes in full precision)."""
+    return a @ b if xp is np else jnp.matmul(a, b, precision=HIGHEST)
+
+
 def _intrinsics_inv(cam: CameraConfig, xp):
     f = cam.focal_px
     c = (cam.size - 1) / 2
@@ -135,7 +146,7 @@ def _image_to_world(cam: CameraConfig, pose, xp, view: View | None = None):
     lift = xp.stack([xp.stack([zero + h, zero, -cxw]),
                      xp.stack([zero, zero + h, -cyw]),
                      xp.stack([zero, zero, zero - 1.0])])
-    return lift @ rt @ _intrinsics_inv(cam, xp)
+    return _mm(xp, _mm(xp, lift, rt), _intrinsics_inv(cam, xp))
 
 
 def homography(cam: CameraConfig, pose, ground, xp=jnp, view: View | None = None):
@@ -148,7 +159,7 @@ def homography(cam: CameraConfig, pose, ground, xp=jnp, view: View | None = None
     k = ground.px_per_m
     x0, y1 = ground.origin[0], ground.origin[1]
     a = xp.asarray([[k, 0.0, -x0 * k - 0.5], [0.0, -k, y1 * k - 0.5], [0.0, 0.0, 1.0]])
-    return a @ _image_to_world(cam, pose, xp, view)
+    return _mm(xp, a, _image_to_world(cam, pose, xp, view))
 
 
 def _sample_grid(cam: CameraConfig, dtype):
@@ -180,7 +191,7 @@ def render(cam: CameraConfig, ground_image, ground_meta, pose, view: View | None
     if view is not None:
         view = View(*(jnp.asarray(v, dtype) for v in view))
     hm = homography(cam, pose, ground_meta, view=view).astype(dtype)
-    q = hm @ _sample_grid(cam, dtype)
+    q = jnp.matmul(hm, _sample_grid(cam, dtype), precision=HIGHEST)
     w = q[2]
     sky = w <= 0
     w_safe = jnp.where(sky, 1.0, w)

@@ -129,6 +129,8 @@ def blank_rf(cfg: LWPRConfig, dt) -> RFState:
 
 
 SMALL = 8  # axes up to this size are reduced by unrolled adds
+# Products over larger axes in full float32 precision (a GPU's default is TF32).
+HIGHEST = jax.lax.Precision.HIGHEST
 
 
 def _rsum(x, axis=-1, keepdims=False):
@@ -158,7 +160,7 @@ def _rmax(x, axis=-1):
 def _matvec(A, v):
     """(K, N, N) @ (K, N) -> (K, N)."""
     if A.shape[-1] > SMALL:
-        return jnp.einsum("kij,kj->ki", A, v)
+        return jnp.einsum("kij,kj->ki", A, v, precision=HIGHEST)
     return _rsum(A * v[:, None, :], axis=-1)
 
 
@@ -364,7 +366,7 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
         Mdx = _matvec(M, dx)
         dqdM = jnp.where(tri, 2.0 * Mdx[:, :, None] * dx[:, None, :], 0.0)
         if n > SMALL:
-            MD = jnp.einsum("kni,kim->knm", M, D)
+            MD = jnp.einsum("kni,kim->knm", M, D, precision=HIGHEST)
         else:
             MD = _rsum(M[:, :, :, None] * D[:, None, :, :], axis=2)
         dJ2dM = 4.0 * g * MD
@@ -412,7 +414,7 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
         D = M * M
     else:
         if n > SMALL:
-            D = jnp.einsum("kin,kim->knm", M, M)
+            D = jnp.einsum("kin,kim->knm", M, M, precision=HIGHEST)
         else:
             D = _rsum(M[:, :, :, None] * M[:, :, None, :], axis=1)
     one_h = 1.0 - h_lev

@@ -37,7 +37,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from jlearn import plain, results
+from jlearn import plain, results, stats
 
 
 def packaged(name: str, pkg: str = os.path.dirname(os.path.abspath(__file__))) -> str:
@@ -99,6 +99,8 @@ class NoiseConf:
         _check(all(s >= 0 for s in self.levels), "noise.levels", self.levels, ">= 0 each")
         _check(len(self.labels) == len(self.levels), "noise.labels", self.labels,
                f"a list of {len(self.levels)} labels (one per level)")
+        _check(len(set(self.labels)) == len(self.labels), "noise.labels", self.labels,
+               "distinct labels (each names its level's figures and table rows)")
 
 
 @dataclass
@@ -106,8 +108,8 @@ class ReportConf:
     """What the report computes (stats.py) and whether the sweep writes it."""
 
     enabled: bool = True
-    last_n: int = 100  # the chapter's "last 100 evaluation points"
-    n_boot: int = 10000
+    last_n: int = stats.LAST_N
+    n_boot: int = stats.N_BOOT
     plots: bool = True
 
     def __post_init__(self):

@@ -84,7 +84,7 @@ def moves_per_point(curves: Sequence[Tuple[str, np.ndarray, np.ndarray]], title:
 
 
 def run_means(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str,
-              last_n: int = 100, max_moves: int = None) -> str:
+              last_n: int = stats.LAST_N, max_moves: int = None) -> str:
     """groups: noise label -> [(method name, moves (R, T))]. Per-run means of the last targets:
     box over runs with every outlier, the mean (diamond) and each run (dot)."""
     fig, axes = plt.subplots(1, len(groups), figsize=(4.8 * len(groups), 4.4), squeeze=False)

@@ -366,3 +366,4 @@ def load_summary(path: str) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
     if problems:
         raise ResultsError(f"{path}: " + "; ".join(problems))
     return arrays, meta
+

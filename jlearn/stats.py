@@ -11,10 +11,12 @@ visiting order. What the chapter reports and how it is computed here:
 - Per-run means of the last targets (median, quartiles): a minority of collapsed runs sets
   the means, so the spread over runs is shown beside them; the fraction of targets at the
   movement cap and of runs with any target there.
-- naive vs integrated: Welch's t-test on the pooled last-100 counts (the chapter's test);
-  paired t-test, Wilcoxon signed-rank and a bootstrap CI of the mean of the per-seed
-  differences of the per-run means (runs of one seed share initial set, targets and noise
-  draws across methods).
+- naive vs integrated: Welch's t-test on the pooled last-100 counts (the chapter's test,
+  whose unit is the target: the targets of one run are not independent, so its p-values
+  are too small); paired t-test, Wilcoxon signed-rank and a bootstrap CI of the mean of the
+  per-seed differences of the per-run means (runs of one seed share initial set, targets
+  and noise draws across methods), and Welch's t-test on the per-run means (the unit the
+  run, for cells whose runs are not paired).
 """
 
 from typing import Dict, Optional, Sequence
@@ -22,8 +24,11 @@ from typing import Dict, Optional, Sequence
 import numpy as np
 from scipy import stats as st
 
+LAST_N = 100  # the chapter's "last 100 evaluation points"
+N_BOOT = 10000  # bootstrap resamples of every CI
 
-def last_n_slice(n_targets: int, last_n: int = 100) -> slice:
+
+def last_n_slice(n_targets: int, last_n: int = LAST_N) -> slice:
     """The chapter's "last 100 evaluation points"; for short runs, at most the second half."""
     n = max(1, min(int(last_n), n_targets - n_targets // 2))
     return slice(n_targets - n, n_targets)
@@ -47,7 +52,7 @@ def quartiles(x: np.ndarray) -> np.ndarray:
     return np.percentile(np.asarray(x, dtype=float).reshape(-1), [0, 25, 50, 75, 100])
 
 
-def bootstrap_ci(x: np.ndarray, n_boot: int = 10000, level: float = 0.95,
+def bootstrap_ci(x: np.ndarray, n_boot: int = N_BOOT, level: float = 0.95,
                  seed: int = 0) -> np.ndarray:
     """Percentile bootstrap CI of the mean of the 1-D sample x (scipy.stats.bootstrap)."""
     x = np.asarray(x, dtype=float).reshape(-1)
@@ -71,13 +76,13 @@ def mean_band(moves: np.ndarray, level: float = 0.95):
     return mean, mean - half, mean + half
 
 
-def run_means(moves: np.ndarray, last_n: int = 100) -> np.ndarray:
+def run_means(moves: np.ndarray, last_n: int = LAST_N) -> np.ndarray:
     """Mean movements per target of each run over its last targets, (R, T) -> (R,)."""
     m = np.asarray(moves, dtype=float)
     return m[:, last_n_slice(m.shape[1], last_n)].mean(axis=1)
 
 
-def at_cap(moves: np.ndarray, reached: np.ndarray, max_moves: int, last_n: int = 100):
+def at_cap(moves: np.ndarray, reached: np.ndarray, max_moves: int, last_n: int = LAST_N):
     """(fraction of last targets at the cap, fraction of runs with any last target there).
 
     A target is at the cap when it used max_moves movements without being reached."""
@@ -88,7 +93,7 @@ def at_cap(moves: np.ndarray, reached: np.ndarray, max_moves: int, last_n: int =
 
 
 def summarize(moves: np.ndarray, reached: np.ndarray, cluster: np.ndarray,
-              n_rfs: Optional[np.ndarray] = None, last_n: int = 100, n_boot: int = 10000,
+              n_rfs: Optional[np.ndarray] = None, last_n: int = LAST_N, n_boot: int = N_BOOT,
               seed: int = 0, max_moves: Optional[int] = None) -> Dict[str, object]:
     """Every per-cell number of the report. moves, reached, n_rfs: (R, T); cluster: (T,)."""
     if int(n_boot) < 1:
@@ -137,13 +142,14 @@ def rank_biserial(d: np.ndarray) -> float:
 
 
 def compare(a_last: np.ndarray, b_last: np.ndarray, a_ids: Optional[Sequence[int]] = None,
-            b_ids: Optional[Sequence[int]] = None, n_boot: int = 10000,
+            b_ids: Optional[Sequence[int]] = None, n_boot: int = N_BOOT,
             seed: int = 0) -> Dict[str, float]:
     """Tests of "a needs more movements than b" on their last-n targets, (Ra, n) and (Rb, n).
 
-    diff = mean(a) - mean(b). Welch: pooled per-(run, target) counts. Paired: the per-run
-    means of the runs both cells share (by run id; all runs in order when ids are None);
-    paired_ci_*: percentile bootstrap 95% CI of the mean per-seed difference.
+    diff = mean(a) - mean(b). Welch: pooled per-(run, target) counts. runs_welch: Welch on
+    the per-run means. Paired: the per-run means of the runs both cells share (by run id;
+    all runs in order when ids are None); paired_ci_*: percentile bootstrap 95% CI of the
+    mean per-seed difference.
     """
     if int(n_boot) < 1:
         raise ValueError(f"n_boot must be >= 1, got {n_boot!r}")
@@ -155,6 +161,11 @@ def compare(a_last: np.ndarray, b_last: np.ndarray, a_ids: Optional[Sequence[int
                    welch_d=cohen_d(a_last, b_last))
     else:
         out.update(welch_t=np.nan, welch_p=np.nan, welch_d=np.nan)
+    ma, mb = a_last.mean(axis=1), b_last.mean(axis=1)
+    out.update(runs_welch_t=np.nan, runs_welch_p=np.nan)
+    if ma.size > 1 and mb.size > 1 and (ma.std() > 0 or mb.std() > 0):
+        w = st.ttest_ind(ma, mb, equal_var=False)
+        out.update(runs_welch_t=float(w.statistic), runs_welch_p=float(w.pvalue))
     if a_ids is None or b_ids is None:
         n = min(len(a_last), len(b_last))
         ia, ib = np.arange(n), np.arange(n)

@@ -638,3 +638,10 @@ def test_lanes_value_is_checked_with_the_config():
     app.validate(_compose(["lanes=loop"]))
     with pytest.raises(app.ConfigError, match="lanes must be one of"):
         app.validate(_compose(["lanes=lockstep"]))
+
+
+def test_duplicate_noise_labels_are_rejected_before_anything_runs():
+    with pytest.raises(app.ConfigError, match=r"noise.labels must be distinct labels .*got "
+                                              r"\['low', 'low', 'low'\]"):
+        app.validate(_compose(["noise.labels=[low,low,low]"]))
+    app.validate(_compose(["noise.labels=[a,b,c]"]))

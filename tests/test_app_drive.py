@@ -138,12 +138,16 @@ SHORT = ["experiment=drive", "experiment.layout=small",
          "experiment.phases=[{name: demo, laps: 0.3, demo_corners: 1}]", "progress=false"]
 
 
-def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
-    calls = []
-
+def _fake_experiment(calls, spread=False):
+    """A stand-in for scenario.run_experiment on _fake_records (spread: each seed its own
+    path and cross-track)."""
     def fake_run_experiment(cfg, seeds=1, key=None, log=print):
         calls.append((cfg, seeds))
         recs, frames = _fake_records(cfg, seeds)
+        if spread:
+            for rec in recs.values():
+                rec["x"] = np.arange(seeds)[:, None] + rec["progress"]
+                rec["cross_track"] = 0.05 * np.arange(1, seeds + 1)[:, None] * rec["progress"]
         rows = scenario.phase_tables(cfg, recs, {"demo": 0.5})
         return dict(records=recs, rows=rows, mean_rows=scenario.mean_rows(rows, cfg),
                     lane_widths={"demo": 0.5}, lwpr_cfg=cfg.lwpr,
@@ -151,7 +155,12 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
                     timing={"total": 0.0}, seeds=seeds, frames=frames,
                     seed_ids=list(range(seeds)), world_facts=None)
 
-    monkeypatch.setattr(scenario, "run_experiment", fake_run_experiment)
+    return fake_run_experiment
+
+
+def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(scenario, "run_experiment", _fake_experiment(calls))
     c = _compose([*SHORT, "experiment.seeds=2"])
     out = str(tmp_path / "drive")
     r = app.run_drive(c, out)
@@ -174,6 +183,37 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
     assert "demo/mode has values outside" in capsys.readouterr().out
     c2 = _compose([*SHORT, "experiment.seeds=1"])
     assert not app.run_drive(c2, out)["skipped"] and len(calls) == 3
+
+
+def test_jlearn_report_reads_drive_output_full_or_summary(tmp_path, monkeypatch, capsys):
+    import shutil
+
+    from jlearn import report
+
+    monkeypatch.setattr(scenario, "run_experiment", _fake_experiment([], spread=True))
+    job = tmp_path / "runs" / "a"
+    app.run_drive(_compose([*SHORT, "experiment.seeds=3"]), str(job))
+    assert report.main([str(job), "--out", str(tmp_path / "full")]) == 0
+    full = tmp_path / "full"
+    for f in ("metrics.md", "metrics.csv", "claims.md", "claims.csv"):
+        assert (full / f).read_text() == (job / f).read_text(), f
+    for f in ("trajectories.png", "steering.png", "distributions.png"):
+        assert (full / f).stat().st_size > 0, f
+    md = (full / "report.md").read_text()
+    assert md.startswith("# Driving results") and (job / "metrics.md").read_text() in md
+    # the summary alone gives the same tables
+    only = tmp_path / "only" / "a"
+    shutil.copytree(job, only)
+    (only / results.DRIVE_FILE).unlink()
+    assert report.main([str(only), "--out", str(tmp_path / "sum")]) == 0
+    for f in ("metrics.md", "metrics.csv", "claims.md", "claims.csv"):
+        assert (tmp_path / "sum" / f).read_text() == (full / f).read_text(), f
+    # two jobs: one folder each
+    shutil.copytree(job, tmp_path / "runs" / "b")
+    assert report.main([str(tmp_path / "runs"), "--out", str(tmp_path / "two"), "--no-plots"]) == 0
+    assert (tmp_path / "two" / "a" / "metrics.md").exists()
+    assert (tmp_path / "two" / "b" / "claims.md").exists()
+    assert "## b: 3 seed(s)" in (tmp_path / "two" / "report.md").read_text()
 
 
 def test_cli_rejects_bad_drive_config(tmp_path):

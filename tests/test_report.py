@@ -2,8 +2,9 @@
 CLI and its failure exits."""
 
 import csv
-import zlib
 import os
+import shutil
+import zlib
 
 import numpy as np
 import pytest
@@ -139,6 +140,8 @@ def test_tests_table_against_scipy(built, jobs):
         assert float(row["welch_p"]) == pytest.approx(w.pvalue, rel=1e-6, abs=1e-300)
         p = st.ttest_rel(a.mean(1), b.mean(1))
         assert float(row["paired_p"]) == pytest.approx(p.pvalue, rel=1e-9)
+        wr = st.ttest_ind(a.mean(1), b.mean(1), equal_var=False)
+        assert float(row["runs_welch_p"]) == pytest.approx(wr.pvalue, rel=1e-9)
         wx = st.wilcoxon(a.mean(1) - b.mean(1))
         assert float(row["wilcoxon_p"]) == pytest.approx(wx.pvalue, rel=1e-9)
         ci = st.bootstrap((a.mean(1) - b.mean(1),), np.mean, n_resamples=500,
@@ -156,6 +159,8 @@ def test_different_seeds_are_not_paired(tmp_path):
     t = report.tables(report.load_cells([str(tmp_path)]), n_boot=200)["tests"]
     assert len(t) == 2 and all(r["n_pairs"] == 0 and np.isnan(r["paired_p"]) for r in t)
     assert all(r["welch_p"] < 1 for r in t)
+    for r, line in zip(t, report.verdicts(t)):  # the verdict's unit is the run, unpaired
+        assert f"Welch on the per-run means (runs not paired): p = {r['runs_welch_p']:.2g}" in line
 
 
 def test_overflowing_runs_are_flagged(tmp_path):
@@ -230,3 +235,255 @@ def test_build_rejects_bad_numbers(jobs, tmp_path):
     with pytest.raises(report.ReportError, match="last_n must be >= 1"):
         report.build([root], str(tmp_path / "r"), last_n=0)
     assert not os.path.exists(tmp_path / "r")
+
+
+def _fixed_job(root, label, moves, seed=0, sigmas=SIGMAS[:1], labels=LABELS[:1], sweep="test",
+               method=None):
+    """A reaching job with the given movements (S, R, T) (every target reached)."""
+    moves = np.asarray(moves, np.int32)
+    S_, R_, T_ = moves.shape
+    arrays = {"moves": moves, "error": np.zeros(moves.shape), "true_error": np.zeros(moves.shape),
+              "reached": np.ones(moves.shape, bool), "n_updates": np.cumsum(moves, -1),
+              "n_rfs": np.full(moves.shape, 5, np.int32), "targets": np.zeros(moves.shape + (2,)),
+              "cluster": np.broadcast_to(np.arange(T_) % C, moves.shape).astype(np.int32),
+              "n_overflow": np.zeros((S_, R_), np.int32)}
+    meta = {"experiment": "reach", "sweep_name": sweep, "label": label, "tag": "",
+            "method": method or label, "jacobian": "hybrid", "sigmas": list(sigmas),
+            "noise_labels": list(labels), "run_ids": list(range(R_)), "seed": seed,
+            "max_moves": 100, "tol": 0.15, "n_targets": T_, "precision": "float64",
+            "wrap": "all", "max_rfs": 128}
+    d = os.path.join(root, sweep, f"method={label}")
+    os.makedirs(d, exist_ok=True)
+    results.save(os.path.join(d, results.RESULTS_FILE), arrays, meta)
+    return d
+
+
+def _welch_only(root):
+    """naive vs integrated where pooled Welch is significant and the paired tests are not:
+    each of 10 runs differs by a large, sign-alternating amount, the mean difference small."""
+    rng = np.random.default_rng(7)
+    R_, T_ = 10, 200
+    d = np.array([4, -3, 4, -3, 4, -3, 4, -3, 4, -3])  # mean 0.5
+    naive = 8 + rng.integers(0, 2, (1, R_, T_))
+    integ = naive - d[None, :, None] + rng.integers(0, 2, (1, R_, T_)) - rng.integers(0, 2, (1, R_, T_))
+    _fixed_job(root, "naive", naive)
+    _fixed_job(root, "integrated", integ)
+
+
+def test_the_verdict_is_the_runs_test_not_welch_on_pooled_targets(tmp_path):
+    _welch_only(str(tmp_path))
+    (r,) = report.tables(report.load_cells([str(tmp_path)]), n_boot=200)["tests"]
+    assert r["welch_p"] < 1e-3 and r["paired_p"] > 0.1 and r["wilcoxon_p"] > 0.1 and r["diff"] > 0
+    (line,) = report.verdicts([r])
+    assert "**no significant difference**" in line
+    assert "paired t and Wilcoxon on 10 seeds" in line
+    assert f"Welch on pooled targets: p = {r['welch_p']:.2g}" in line
+    assert line.endswith("Not reproduced.")  # the chapter's level: the runs do not show it
+    # both run tests significant: the verdict follows them
+    sig = dict(r, paired_p=0.001, wilcoxon_p=0.002)
+    assert "**integrated needs fewer movements, significant**" in report.verdicts([sig])[0]
+    assert report.verdicts([sig])[0].endswith(" Reproduced.")
+    more = dict(sig, diff=-1.0)
+    assert "integrated needs MORE movements" in report.verdicts([more])[0]
+    # one of the two: not significant, and the line says they disagree
+    half = dict(r, paired_p=0.001)
+    assert "**no significant difference**" in report.verdicts([half])[0]
+    assert "(the two disagree)" in report.verdicts([half])[0]
+    # the learners' verdicts decide the same way
+    lr = dict(r, method="naive", other="mlp", mean_lwpr=1.0, mean_other=2.0, reached_lwpr=1.0,
+              reached_other=1.0)
+    assert "**no significant difference**" in report.learner_verdicts([lr])[0]
+    assert "**mlp needs fewer movements, significant**" in report.learner_verdicts(
+        [dict(lr, paired_p=0.001, wilcoxon_p=0.002)])[0]
+    md = open(report.build([str(tmp_path)], str(tmp_path / "rep"), n_boot=200,
+                           plots=False)["report.md"]).read()
+    claim = md.split("## The chapter's claim, tested (per run)")[1]
+    assert "significant (Welch)" not in md and "**no significant difference**" in claim
+
+
+def _tex_rows(text):
+    body = [ln for ln in text.splitlines() if ln.endswith("\\\\")]
+    un = [("$<$", "<"), ("$>$", ">"), ("\\_", "_"), ("\\%", "%"), ("\\&", "&"), ("\\#", "#")]
+    rows = []
+    for ln in body:
+        cells = ln[:-len(" \\\\")].split(" & ")
+        for a, b in un:
+            cells = [c.replace(a, b) for c in cells]
+        rows.append(cells)
+    return rows
+
+
+def _md_rows(text):
+    lines = [ln for ln in text.splitlines() if ln.startswith("|")]
+    return [[c.strip() for c in ln.strip("|").split(" | ")] for ln in lines if not ln.startswith("|---")]
+
+
+def test_latex_tables_hold_the_markdown_and_csv_numbers(built):
+    out, _ = built
+    for name in ("tp", "last", "tests"):
+        tex = _tex_rows(open(os.path.join(out, f"{name}.tex")).read())
+        md = _md_rows(open(os.path.join(out, f"{name}.md")).read())
+        with open(os.path.join(out, f"{name}.csv")) as f:
+            rows = list(csv.reader(f))
+        assert tex == md and len(tex) == len(rows) > 1, name
+        assert tex[0] == rows[0]
+        for t_row, c_row in zip(tex[1:], rows[1:]):
+            for key, t, c in zip(rows[0], t_row, c_row):
+                try:
+                    cv = float(c)
+                except ValueError:
+                    assert t == c, (name, key)
+                    continue
+                if np.isnan(cv):
+                    assert t == "n/a", (name, key)
+                    continue
+                tv = float(t)  # as printed: its last digit is the precision
+                digits = len(t.split("e")[0].split(".")[1]) if "." in t.split("e")[0] else 0
+                exp = int(t.split("e")[1]) if "e" in t else 0
+                assert abs(tv - cv) <= 0.5 * 10.0 ** (exp - digits) * (1 + 1e-9), (name, key, t, c)
+    tests = _tex_rows(open(os.path.join(out, "tests.tex")).read())
+    assert "welch_p" in tests[0] and "paired_p" in tests[0] and "wilcoxon_p" in tests[0]
+
+
+def _job_folder(tmp_path):
+    d = tmp_path / "job"
+    d.mkdir()
+    _fixed_job(str(tmp_path / "src"), "naive", np.full((1, 3, 8), 2))
+    src = tmp_path / "src" / "test" / "method=naive"
+    for f in os.listdir(src):
+        shutil.copy(src / f, d / f)
+    (d / "config.yaml").write_text("method: naive\n")
+    return src, d
+
+
+def test_out_never_replaces_what_the_report_did_not_write(tmp_path, capsys):
+    src, job = _job_folder(tmp_path)
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    (user / "report.md").write_text("my own report")
+    afile = tmp_path / "paper.tex"
+    afile.write_text("a file")
+    for out, why in ((job, "exists and is not a report of jlearn-report (it holds config.yaml, results.npz"),
+                     (user, "exists and is not a report of jlearn-report (it holds notes.txt, report.md)"),
+                     (afile, "exists and is not a folder")):
+        before = {p.name: p.read_bytes() for p in (out.iterdir() if out.is_dir() else [out])}
+        assert report.main([str(src), "--out", str(out), "--no-plots", "--n-boot", "20"]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: {why}" in err and "Traceback" not in err
+        assert {p.name: p.read_bytes() for p in (out.iterdir() if out.is_dir() else [out])} == before
+    # an empty folder takes a report; a report is replaced by the next one
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert report.main([str(src), "--out", str(empty), "--no-plots", "--n-boot", "20"]) == 0
+    assert (empty / "report.md").exists() and (empty / report.MARKER).exists()
+    (empty / "tp.csv").write_text("stale")
+    assert report.main([str(src), "--out", str(empty), "--no-plots", "--n-boot", "20"]) == 0
+    assert (empty / "tp.csv").read_text() != "stale"
+    # a file added to a report is the user's: the folder is no longer replaced
+    (empty / "my_notes.txt").write_text("mine")
+    assert report.main([str(src), "--out", str(empty), "--no-plots", "--n-boot", "20"]) == 2
+    assert "my_notes.txt" in capsys.readouterr().err and (empty / "my_notes.txt").exists()
+
+
+def test_an_earlier_report_without_its_marker_is_replaced(tmp_path):
+    src, _ = _job_folder(tmp_path)
+    out = tmp_path / "old"
+    report.build([str(src)], str(out), n_boot=20, plots=False)
+    (out / report.MARKER).unlink()
+    (out / "moves_low.png").write_bytes(b"old figure")
+    report.build([str(src)], str(out), n_boot=20, plots=False)
+    assert not (out / "moves_low.png").exists() and (out / report.MARKER).exists()
+
+
+def test_default_out_is_under_outputs_never_beside_the_results(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    _fixed_job("results/reach", "naive", np.full((1, 3, 8), 2), sweep="paper")
+    before = sorted(str(p) for p in (tmp_path / "results").rglob("*"))
+    assert report.main(["results/reach/paper", "--no-plots", "--n-boot", "20"]) == 0
+    assert (tmp_path / "outputs" / "reports" / "reach" / "paper" / "report.md").exists()
+    assert sorted(str(p) for p in (tmp_path / "results").rglob("*")) == before
+    assert report.default_out(str(tmp_path.parent)) == os.path.join(
+        "outputs", "reports", tmp_path.parent.name)
+
+
+def test_figures_of_one_label_at_two_levels_are_not_overwritten(tmp_path):
+    m = np.full((2, 3, 8), 2)
+    _fixed_job(str(tmp_path), "naive", m, sigmas=[0.01, 0.02], labels=["low", "low"])
+    written = report.build([str(tmp_path)], str(tmp_path / "rep"), n_boot=20)
+    assert "moves_low.png" in written and "moves_low_2.png" in written
+    md = open(written["report.md"]).read()
+    assert "](moves_low.png)" in md and "](moves_low_2.png)" in md
+    assert report.unique_names(["a", "a", "a_2", "b"]) == ["a", "a_2", "a_2_2", "b"]
+
+
+def test_errors_name_what_the_report_reads(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert report.main([str(tmp_path / "empty")]) == 2
+    assert "no results.npz, drive_raw.npz or summary.npz at or below this folder" in \
+        capsys.readouterr().err
+    d = tmp_path / "other"
+    d.mkdir()
+    results.save(str(d / results.RESULTS_FILE), {"x": np.zeros(2)}, {"experiment": "juggle"})
+    assert report.main([str(d), "--out", str(tmp_path / "r")]) == 2
+    assert "experiment 'juggle' in its metadata; jlearn-report reads reach, reach_pose, drive" \
+        in capsys.readouterr().err
+
+
+def _pose_job(root, label, rate, singular=False, R_=4, T_=16):
+    """A pose results file (jlearn.report.pose.check passes) of Poisson movements."""
+    from jlearn.report import pose
+
+    rng = np.random.default_rng(zlib.crc32(label.encode()))
+    shape = (1, R_, T_)
+    moves = np.minimum(rng.poisson(rate, shape) + 1, 30).astype(np.int32)
+    pos = rng.uniform(0, 0.004, shape)
+    ang = rng.uniform(0, 0.02, shape)
+    a = {"moves": moves, "probes": moves // 2, "pos_error": pos, "ang_error": ang,
+         "true_pos_error": pos * 0.9, "true_ang_error": ang * 0.9,
+         "reached": (pos <= 0.003) & (ang <= 0.015), "n_updates": np.cumsum(moves, -1),
+         "n_rfs": np.full(shape, 4, np.int32),
+         "cluster": np.broadcast_to(np.arange(T_) % 4, shape).astype(np.int32),
+         "oracle_iters": np.full(shape, 7, np.int32), "oracle_reached": np.ones(shape, bool),
+         "oracle_pos_error": pos * 0.1, "oracle_ang_error": ang * 0.1,
+         "q_final": rng.normal(size=shape + (7,)), "targets": np.zeros(shape + (6,)),
+         "q_targets": np.zeros(shape + (7,)), "n_overflow": np.zeros((1, R_), np.int32)}
+    cfg = {"arm": "kuka_lwr", "cluster_angles": [0, 1, 2, 3], "max_moves": 30, "tol": 0.003,
+           "tol_angle": 0.015, "rot_scale": 0.5, "precision": "float64", "change_at": -1,
+           "singular": singular}
+    meta = {"experiment": "reach_pose", "sweep_name": "p", "label": label, "tag": "",
+            "method": label, "jacobian": "hybrid", "precision": "float64", "sigmas": [0.004],
+            "noise_labels": ["medium"], "run_ids": list(range(R_)), "seed": 0, "n_targets": T_,
+            "n_joints": 7, "max_moves": 30, "tol": 0.003, "tol_angle": 0.015,
+            "oracle_iterations": 100, "config": cfg}
+    assert pose.check(a, pose._expect_meta(meta)) == []
+    d = os.path.join(root, f"method={label}")
+    os.makedirs(d, exist_ok=True)
+    results.save(os.path.join(d, results.RESULTS_FILE), a, meta)
+    return d
+
+
+def test_jlearn_report_reads_pose_output_full_or_summary(tmp_path, capsys):
+    root = tmp_path / "pose"
+    for label, rate in (("lm", 6.0), ("naive", 4.0), ("integrated", 3.0)):
+        _pose_job(str(root), label, rate, singular=True)
+    assert report.main([str(root), "--out", str(tmp_path / "a"), "--n-boot", "50"]) == 0
+    md = open(tmp_path / "a" / "report.md").read()
+    assert md.startswith("# Pose reaching results") and "## Near-singular desired poses" in md
+    assert (tmp_path / "a" / "moves_medium.png").exists()
+    assert report.write_summaries([str(root)])
+    only = tmp_path / "only"
+    shutil.copytree(root, only)
+    for p in only.rglob(results.RESULTS_FILE):
+        p.unlink()
+    assert report.main([str(only), "--out", str(tmp_path / "b"), "--n-boot", "50"]) == 0
+    for name in ("tp.csv", "precision.csv", "tests.csv", "singular.csv"):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text(), name
+    # the pose jobs beside planar ones: one experiment at a time, each named
+    _fixed_job(str(tmp_path / "mixed"), "naive", np.full((1, 3, 8), 2))
+    shutil.copytree(root, tmp_path / "mixed" / "pose")
+    capsys.readouterr()
+    assert report.main([str(tmp_path / "mixed"), "--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err
+    assert "the paths hold jobs of 2 experiments (" in err and "reach: 1 job(s), e.g." in err
+    assert "reach_pose: 3 job(s), e.g." in err and not (tmp_path / "c").exists()

@@ -1,14 +1,20 @@
-"""`jlearn-report PATH...`: reaching job outputs -> Markdown, CSV and LaTeX tables + PNG plots.
+"""`jlearn-report PATH...`: any experiment's job outputs -> Markdown, CSV and LaTeX tables + PNG plots.
 
 A path is a results file, a job folder holding one, or a sweep folder (every job folder
-below it); a job folder's full file (results.npz) is read where it is there, else its
-summary.npz (jlearn.results: what the report reads; both give the same report). Each file
-is checked (jlearn.results) and any failure is an error naming the file. The report is built in a temporary folder and renamed into place. Each results file
-is one job (one method, all its noise levels and
-runs); a *cell* is one (job, noise level). The tables: movements per cluster (Tp totals) with
-the chapter's own numbers beside them, the last-100-targets summary (mean, bootstrap 95% CI,
-quartiles, fraction reached), and naive vs integrated tests per noise level (Welch's, the
-chapter's, and paired t / Wilcoxon on per-seed differences). With more than one learner
+below it); a job folder's full file (results.npz, drive_raw.npz) is read where it is there,
+else its summary.npz (jlearn.results: what the report reads; both give the same report).
+Each file is checked and any failure is an error naming the file. The jobs' metadata names
+their experiment: planar reaching and its learners (this module), poses
+(jlearn.report.pose) or driving (jlearn.report.drive); one experiment per report. The
+report is built in a temporary folder and renamed into place, into a new or empty folder or
+over an earlier report, never over anything else (`check_out`).
+
+Reaching: each results file is one job (one method, all its noise levels and runs); a
+*cell* is one (job, noise level). The tables: movements per cluster (Tp totals) with the
+chapter's own numbers beside them, the last-100-targets summary (mean, bootstrap 95% CI,
+quartiles, fraction reached), and naive vs integrated tests per noise level: paired t /
+Wilcoxon on per-seed differences, which decide the verdicts (`run_test`), and Welch's on the
+pooled targets, the chapter's test, beside them. With more than one learner
 (reach.ReachConfig.learner: lwpr, mlp) the tables put the learner beside the method, naive
 and integrated are compared within each learner, and each method's learners are compared
 with LWPR on the same keys (paired by run id). The cap `max_moves` is stated with the
@@ -18,7 +24,9 @@ results: a target not reached counts max_moves movements, so the cap shapes mean
 import argparse
 import csv
 import dataclasses
+import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -225,7 +233,7 @@ def _compare_last(a, b, last_n: int, n_boot: int):
                                      n_boot=n_boot)
 
 
-def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dict[str, list]:
+def tables(cells: Sequence[Cell], last_n: int = stats.LAST_N, n_boot: int = stats.N_BOOT) -> Dict[str, list]:
     """The report's tables as lists of row dicts: tp, last, tests (naive vs integrated, within
     a learner) and learners (each learner against LWPR, within a method)."""
     tp_rows, last_rows, test_rows, learner_rows = [], [], [], []
@@ -297,52 +305,82 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
     return {"tp": tp_rows, "last": last_rows, "tests": test_rows, "learners": learner_rows}
 
 
-def verdicts(test_rows: List[dict], alpha: float = 0.01) -> List[str]:
-    """One line per comparison: does integrated need fewer movements than naive (p < alpha)?"""
+ALPHA = 0.01  # the chapter's significance level (section 4.1)
+
+
+def run_test(r: dict, alpha: float = ALPHA) -> Dict[str, object]:
+    """The verdict of one comparison row (stats.compare), from the tests whose unit is the
+    run: paired t and Wilcoxon on the per-seed differences where the runs are paired (at
+    least 2 shared seeds; significant when both are, p < alpha), else Welch on the per-run
+    means. Welch on the pooled targets (the chapter's test) never decides: its unit is the
+    target, and the targets of one run are not independent.
+
+    Returns {"test": the deciding test's name, "significant", "lower": b needs fewer
+    movements than a (diff > 0), "text": what the tests say, with their p-values}."""
+    def sig(p):
+        return p is not None and not np.isnan(p) and p < alpha
+
+    lower = r["diff"] > 0
+    if r["n_pairs"] >= 2:
+        name = f"paired t and Wilcoxon on {r['n_pairs']} seeds"
+        pt, pw = sig(r["paired_p"]), sig(r["wilcoxon_p"])
+        significant = pt and pw
+        ps = (f"paired t p = {_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = "
+              f"{_fmt(r['wilcoxon_p'], 'wilcoxon_p')}")
+        if pt != pw:
+            ps += " (the two disagree)"
+    else:
+        name = "Welch on the per-run means (runs not paired)"
+        significant = sig(r.get("runs_welch_p", np.nan))
+        ps = f"p = {_fmt(r.get('runs_welch_p', np.nan), 'runs_welch_p')}"
+    return {"test": name, "significant": significant, "lower": lower,
+            "text": f"{name}: {ps}"}
+
+
+def verdicts(test_rows: List[dict], alpha: float = ALPHA) -> List[str]:
+    """One line per comparison: does integrated need fewer movements than naive? Decided
+    by `run_test`; Welch on the pooled targets follows, labelled as the chapter's test."""
     lines = []
     for r in test_rows:
-        better = r["diff"] > 0
-        sig = {k: (not np.isnan(r[k])) and r[k] < alpha for k in ("welch_p", "paired_p",
-                                                                   "wilcoxon_p")}
-        if better and sig["welch_p"]:
-            what = "integrated needs fewer movements, significant (Welch)"
-        elif not better and sig["welch_p"]:
-            what = "integrated needs MORE movements, significant (Welch)"
+        v = run_test(r, alpha)
+        if not v["significant"]:
+            what = "no significant difference"
+        elif v["lower"]:
+            what = "integrated needs fewer movements, significant"
         else:
-            what = "no significant difference (Welch)"
-        chapter = " The chapter: integrated better, p < 0.01." if r.get("chapter_p") else ""
-        verdict = ""
+            what = "integrated needs MORE movements, significant"
+        chapter = ""
         if r.get("chapter_p"):
-            verdict = " Reproduced." if better and sig["welch_p"] else " Not reproduced."
+            chapter = (" The chapter: integrated better, p < 0.01 (Welch on pooled targets). "
+                       + ("Reproduced." if v["significant"] and v["lower"] else "Not reproduced."))
         who = f" (learner {r['learner']})" if "learner" in r else ""
         lines.append(
             f"- noise {r['noise']} ({r['sigma']:g}), {r['naive']} vs {r['integrated']}{who}: "
             f"{r['mean_naive']:.2f} vs {r['mean_integrated']:.2f} movements per target; "
-            f"{what}; Welch p = {_fmt(r['welch_p'], 'welch_p')}, paired t p = "
-            f"{_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = {_fmt(r['wilcoxon_p'], 'wilcoxon_p')}"
-            f" ({r['n_pairs']} paired runs; mean paired difference, bootstrap 95% CI "
-            f"[{_fmt(r['paired_ci_low'])}, {_fmt(r['paired_ci_high'])}]).{chapter}{verdict}")
+            f"**{what}** ({v['text']}; mean paired difference, bootstrap 95% CI "
+            f"[{_fmt(r['paired_ci_low'])}, {_fmt(r['paired_ci_high'])}]). The chapter's test, "
+            f"Welch on pooled targets: p = {_fmt(r['welch_p'], 'welch_p')}.{chapter}")
     return lines or ["- (no naive and integrated cells to compare)"]
 
 
-def learner_verdicts(rows: List[dict], alpha: float = 0.01) -> List[str]:
+def learner_verdicts(rows: List[dict], alpha: float = ALPHA) -> List[str]:
     """One line per learner comparison: does the other learner need fewer movements than LWPR
-    with the same method on the same keys (paired t, p < alpha)?"""
+    with the same method on the same keys? Decided by `run_test`."""
     lines = []
     for r in rows:
-        if np.isnan(r["paired_p"]) or r["paired_p"] >= alpha:
-            what = "no significant difference (paired t)"
-        elif r["diff"] > 0:
-            what = f"{r['other']} needs fewer movements, significant (paired t)"
+        v = run_test(r, alpha)
+        if not v["significant"]:
+            what = "no significant difference"
+        elif v["lower"]:
+            what = f"{r['other']} needs fewer movements, significant"
         else:
-            what = f"{r['other']} needs MORE movements, significant (paired t)"
+            what = f"{r['other']} needs MORE movements, significant"
         lines.append(
             f"- noise {r['noise']} ({r['sigma']:g}), {r['method']}: lwpr {r['mean_lwpr']:.2f} vs "
-            f"{r['other']} {r['mean_other']:.2f} movements per target; {what}; paired t p = "
-            f"{_fmt(r['paired_p'], 'paired_p')}, Wilcoxon p = {_fmt(r['wilcoxon_p'], 'wilcoxon_p')}"
-            f", Welch p = {_fmt(r['welch_p'], 'welch_p')} ({r['n_pairs']} paired runs; mean "
-            f"paired difference, bootstrap 95% CI [{_fmt(r['paired_ci_low'])}, "
-            f"{_fmt(r['paired_ci_high'])}]); reached {r['reached_lwpr']:.3f} vs "
+            f"{r['other']} {r['mean_other']:.2f} movements per target; **{what}** "
+            f"({v['text']}; mean paired difference, bootstrap 95% CI "
+            f"[{_fmt(r['paired_ci_low'])}, {_fmt(r['paired_ci_high'])}]); Welch on pooled "
+            f"targets p = {_fmt(r['welch_p'], 'welch_p')}; reached {r['reached_lwpr']:.3f} vs "
             f"{r['reached_other']:.3f}.")
     return lines
 
@@ -405,6 +443,19 @@ def write_csv(path: str, rows: List[dict]) -> None:
             w.writerow({k: (float(v) if isinstance(v, np.floating) else v) for k, v in r.items()})
 
 
+def unique_names(stems: Sequence[str]) -> List[str]:
+    """The stems with every repeat numbered (a, a -> a, a_2), so that no figure overwrites
+    another (e.g. two noise levels of one label)."""
+    out: List[str] = []
+    for s in stems:
+        name, k = s, 1
+        while name in out:
+            k += 1
+            name = f"{s}_{k}"
+        out.append(name)
+    return out
+
+
 def _plots(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
     from jlearn import plots
 
@@ -414,8 +465,9 @@ def _plots(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
     by_noise: Dict[str, List[Cell]] = {}
     for c in cells:
         by_noise.setdefault(f"{c.noise} ({c.sigma:g})", []).append(c)
-    for noise, cs in by_noise.items():
-        fname = "moves_" + cs[0].noise.replace(" ", "_") + ".png"
+    names = unique_names(["moves_" + cs[0].noise.replace(" ", "_") for cs in by_noise.values()])
+    for (noise, cs), stem in zip(by_noise.items(), names):
+        fname = stem + ".png"
         made.append(plots.moves_per_point([(c.full_name, c.moves, c.cluster) for c in cs],
                                           f"Noise {noise}", os.path.join(out_dir, fname), cap))
     made.append(plots.run_means({k: [(c.full_name, c.moves) for c in v]
@@ -502,24 +554,29 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
     md += [
         "## naive vs integrated on the last targets",
         "",
-        "diff = mean(naive) - mean(integrated) (> 0: integrated needs fewer movements). Welch: "
-        "t-test on the pooled per-(run, target) counts, Cohen's d (the chapter's test, which "
-        "found p < 0.01 at every noise level). Paired t (d_z), Wilcoxon signed-rank "
-        "(rank-biserial r) and a bootstrap 95% CI of the mean (paired_ci_low, paired_ci_high) "
-        "on the per-seed differences of the per-run means.",
+        "diff = mean(naive) - mean(integrated) (> 0: integrated needs fewer movements). The "
+        "verdicts below come from the tests whose unit is the run: paired t (d_z) and Wilcoxon "
+        "signed-rank (rank-biserial r) on the per-seed differences of the per-run means, with a "
+        "bootstrap 95% CI of their mean (paired_ci_low, paired_ci_high), both p < 0.01 for a "
+        "significant difference; runs_welch: Welch on the per-run means, the verdict's test "
+        "where runs are not paired. welch: the chapter's test, Welch's t on the pooled "
+        "per-(run, target) counts with Cohen's d (it found p < 0.01 at every noise level); its "
+        "unit is the target, and the targets of one run are not independent, so it is shown "
+        "beside the verdicts and never decides them.",
         "",
         to_markdown(tabs["tests"]),
     ]
-    md += ["## The chapter's claim, tested", ""] + verdicts(tabs["tests"]) + [""]
+    md += ["## The chapter's claim, tested (per run)", ""] + verdicts(tabs["tests"]) + [""]
     if tabs["learners"]:
         md += [
             "## Learners: LWPR vs the others on the last targets",
             "",
             "Same method, same noise level, same keys (run i's initial set, targets and noise "
             "draws are those of run i of the other learner): diff = mean(lwpr) - mean(other) "
-            "(> 0: the other learner needs fewer movements); paired t, Wilcoxon and the "
-            "bootstrap CI on the per-seed differences of the per-run means, Welch on the pooled "
-            "counts; reached_*: fraction of all targets reached.",
+            "(> 0: the other learner needs fewer movements); paired t and Wilcoxon (both p < "
+            "0.01 for a significant difference) and the bootstrap CI on the per-seed differences "
+            "of the per-run means decide; Welch on the pooled counts is shown beside them (its "
+            "unit is the target); reached_*: fraction of all targets reached.",
             "",
             to_markdown(tabs["learners"]),
         ] + learner_verdicts(tabs["learners"]) + [""]
@@ -537,27 +594,185 @@ def write_markdown(out_dir: str, md: List[str], figs: Sequence[str]) -> List[str
     return sorted(os.listdir(out_dir))
 
 
-def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 10000,
+def build(paths: Sequence[str], out_dir: str, last_n: int = stats.LAST_N, n_boot: int = stats.N_BOOT,
           plots: bool = True, command: Optional[str] = None) -> Dict[str, str]:
-    """Write report.md, {tp,last,tests}.{csv,tex,md} and the PNG figures into out_dir.
+    """Write report.md, {tp,last,tests}.{csv,tex,md} and the PNG figures of reaching jobs
+    into out_dir.
 
     Built in a temporary folder beside out_dir and renamed into place: out_dir holds either
-    the previous report or the whole new one. ReportError / ResultsError name the bad input.
+    the previous report or the whole new one (`check_out`: only a report replaces a report).
+    ReportError / ResultsError name the bad input.
     """
-    if int(last_n) < 1:
-        raise ReportError(f"last_n must be >= 1, got {last_n!r}")
-    if int(n_boot) < 1:
-        raise ReportError(f"n_boot must be >= 1, got {n_boot!r}")
+    check_numbers(last_n, n_boot)
+    check_out(out_dir)
     cells = load_cells(paths)
     return write_atomically(out_dir, lambda tmp, srcs: _write_all(
         cells, tmp, last_n, n_boot, plots, command or "jlearn-report " + " ".join(paths), srcs),
         [c.source for c in cells])
 
 
+def check_numbers(last_n: int, n_boot: int) -> None:
+    if int(last_n) < 1:
+        raise ReportError(f"last_n must be >= 1, got {last_n!r}")
+    if int(n_boot) < 1:
+        raise ReportError(f"n_boot must be >= 1, got {n_boot!r}")
+
+
+# --------------------------------------------------------------------------- every experiment
+
+EXPERIMENTS = ("reach", "reach_pose", "drive")
+
+
+def experiments_of(files: Sequence[str]) -> Dict[str, List[str]]:
+    """{experiment: its files} of results / summary files, by their metadata; ReportError
+    naming a file of an experiment no report reads."""
+    out: Dict[str, List[str]] = {}
+    for f in files:
+        kind = results.load(f)[1].get("experiment")
+        if kind not in EXPERIMENTS:
+            raise ReportError(f"{f}: experiment {kind!r} in its metadata; jlearn-report reads "
+                              f"{', '.join(EXPERIMENTS)}")
+        out.setdefault(kind, []).append(f)
+    return out
+
+
+def report(paths: Sequence[str], out_dir: str, last_n: int = stats.LAST_N,
+           n_boot: int = stats.N_BOOT, plots: bool = True,
+           command: Optional[str] = None) -> Dict[str, str]:
+    """The report of the jobs of `paths`, whichever experiment they ran (their metadata says):
+    planar reaching and its learners (`build`), poses (`pose.build`) or driving
+    (`build_drive`). One experiment per report: paths holding several are an error naming
+    what each holds."""
+    check_numbers(last_n, n_boot)
+    check_out(out_dir)
+    files = find_results(paths)
+    kinds = experiments_of(files)
+    if len(kinds) > 1:
+        held = "; ".join(f"{k}: {len(v)} job(s), e.g. {v[0]}" for k, v in kinds.items())
+        raise ReportError(f"the paths hold jobs of {len(kinds)} experiments ({held}); report "
+                          "one experiment at a time")
+    (kind, files), = kinds.items()
+    command = command or "jlearn-report " + " ".join(paths)
+    if kind == "reach":
+        return build(files, out_dir, last_n=last_n, n_boot=n_boot, plots=plots, command=command)
+    if kind == "reach_pose":
+        from jlearn.report import pose
+
+        return pose.build(files, out_dir, last_n=last_n, n_boot=n_boot, plots=plots,
+                          command=command)
+    return build_drive(files, out_dir, plots=plots, command=command)
+
+
+def build_drive(paths: Sequence[str], out_dir: str, plots: bool = True,
+                command: Optional[str] = None) -> Dict[str, str]:
+    """The report of driving jobs: each job's tables and figures (jlearn.report.drive:
+    metrics, claims, worlds, run.json, trajectories, steering, distributions), from its full
+    file or its summary, in out_dir (one job) or one folder per job, and report.md holding
+    every job's metrics and claims."""
+    from jlearn.report import drive
+
+    check_out(out_dir)
+    files = find_results(paths)
+    jobs = []
+    for f in files:
+        arrays, meta = load_job(f)
+        if meta.get("experiment") != "drive":
+            raise ReportError(f"{f}: a {meta.get('experiment')!r} results file, not drive")
+        try:
+            cfg = drive_config(meta)
+        except results.ResultsError as e:
+            raise results.ResultsError(f"{f}: {e}") from None
+        jobs.append((f, arrays, meta, cfg))
+    names = unique_names([os.path.basename(os.path.dirname(os.path.abspath(f))) or "job"
+                          for f in files]) if len(files) > 1 else [""]
+
+    def write(tmp, srcs):
+        md = ["# Driving results", "", f"- Command: `{command or 'jlearn-report ' + ' '.join(paths)}`",
+              f"- Written {time.strftime('%Y-%m-%d %H:%M:%S')} from {len(jobs)} job(s): "
+              + ", ".join(f"`{s}`" for s in srcs), ""]
+        for (f, arrays, meta, cfg), name in zip(jobs, names):
+            sub = os.path.join(tmp, name) if name else tmp
+            os.makedirs(sub, exist_ok=True)
+            drive.write_rows(cfg, meta["rows"], drive.records_of(arrays), meta, sub,
+                             figures=plots)
+            rel = (name + "/") if name else ""
+            md += [f"## {name or 'the job'}: {int(meta['seeds'])} seed(s), learner "
+                   f"{cfg.learner}, PCA {cfg.pca_dim}", "",
+                   f"From `{os.path.relpath(os.path.dirname(f), out_dir)}`; tables as Markdown "
+                   f"and CSV in `{rel or './'}`.", "",
+                   open(os.path.join(sub, "metrics.md")).read(), "",
+                   open(os.path.join(sub, "claims.md")).read(), ""]
+            md += [f"![{rel}{n}]({rel}{n})" for n in sorted(os.listdir(sub))
+                   if n.endswith(".png")] + [""]
+        return write_markdown(tmp, md, [])
+
+    return write_atomically(out_dir, write, files)
+
+
+# --------------------------------------------------------------------------- the output folder
+
+MARKER = ".jlearn-report"  # in a report folder: the names the report wrote (JSON)
+# what a report of this package writes (a report folder of an earlier version, without MARKER,
+# holds only these)
+REPORT_NAMES = re.compile(
+    r"report\.md|(tp|last|tests|learners|precision|recalibration|singular|metrics|claims|worlds)"
+    r"\.(md|csv|tex)|run\.json|(moves_.+|run_means|lwpr_size|trajectories|steering|"
+    r"distributions)\.png")
+
+
+def is_report(path: str) -> bool:
+    """Whether folder `path` holds a report this tool wrote and nothing else: the names its
+    MARKER lists, or (written before there was a marker) report.md and only report files."""
+    names = set(os.listdir(path))
+    marker = os.path.join(path, MARKER)
+    if os.path.isfile(marker):
+        try:
+            with open(marker) as f:
+                wrote = set(json.load(f)["files"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+        return names - {MARKER} <= wrote
+    return "report.md" in names and all(
+        REPORT_NAMES.fullmatch(n) and os.path.isfile(os.path.join(path, n)) for n in names)
+
+
+def check_out(out_dir: str) -> None:
+    """ReportError unless out_dir may take a report: a new or empty folder, or a report this
+    tool wrote (`is_report`; it is replaced). A tool never deletes what it did not write: a
+    file, a job or sweep folder, or a folder of the user's is refused."""
+    if not os.path.lexists(out_dir):
+        return
+    if not os.path.isdir(out_dir) or os.path.islink(out_dir):
+        raise ReportError(f"--out {out_dir}: exists and is not a folder; give a new folder "
+                          "(a report replaces only a report it wrote)")
+    if os.listdir(out_dir) and not is_report(out_dir):
+        held = sorted(os.listdir(out_dir))
+        raise ReportError(
+            f"--out {out_dir}: exists and is not a report of jlearn-report (it holds "
+            f"{', '.join(held[:5])}{', ...' if len(held) > 5 else ''}); give a new folder, or "
+            "the folder of an earlier report (which is replaced)")
+
+
+def default_out(path: str) -> str:
+    """Where a report goes without --out: outputs/reports/<the first path, less a leading
+    results/ or outputs/> under the current folder (git-ignored in the repository), never
+    beside committed results."""
+    p = os.path.abspath(path if os.path.isdir(path) else os.path.dirname(path) or ".")
+    rel = os.path.relpath(p, os.getcwd())
+    parts = [q for q in rel.split(os.sep) if q not in ("", ".")]
+    if not parts or parts[0] == "..":
+        parts = [os.path.basename(p) or "report"]
+    elif parts[0] in ("results", "outputs") and len(parts) > 1:
+        parts = parts[1:]
+    return os.path.join("outputs", "reports", *parts)
+
+
 def write_atomically(out_dir: str, write, sources: Sequence[str]) -> Dict[str, str]:
     """Run write(tmp, srcs) into a temporary folder beside out_dir, then rename it into
-    place: out_dir holds either its previous contents or all of the new ones. srcs: the
-    folders of `sources` relative to out_dir; write returns the names it wrote."""
+    place: out_dir holds either its previous contents or all of the new ones; a MARKER file
+    lists what was written. out_dir must pass `check_out`. srcs: the folders of `sources`
+    relative to out_dir; write returns the names it wrote."""
+    check_out(out_dir)
     out_dir = os.path.abspath(out_dir)
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
@@ -566,8 +781,11 @@ def write_atomically(out_dir: str, write, sources: Sequence[str]) -> Dict[str, s
     os.chmod(tmp, 0o755)
     try:
         names = write(tmp, srcs)
+        with open(os.path.join(tmp, MARKER), "w") as f:
+            json.dump({"tool": "jlearn-report", "files": sorted(names)}, f)
         old = None
         if os.path.exists(out_dir):
+            check_out(out_dir)
             old = tempfile.mkdtemp(prefix=".report-old-", dir=parent)
             os.rename(out_dir, os.path.join(old, "report"))
         os.rename(tmp, out_dir)
@@ -594,11 +812,15 @@ def _positive(name: str):
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(prog="jlearn-report", description=__doc__.splitlines()[0])
-    ap.add_argument("paths", nargs="+", help="results.npz files, job folders or sweep folders")
-    ap.add_argument("--out", default=None, help="output folder (default: <first path>/report)")
-    ap.add_argument("--last-n", type=_positive("--last-n"), default=100,
+    ap.add_argument("paths", nargs="+",
+                    help="results files (results.npz, drive_raw.npz, summary.npz), job folders "
+                         "or sweep folders of one experiment (reach, reach_pose or drive)")
+    ap.add_argument("--out", default=None,
+                    help="output folder: new, empty, or an earlier report (replaced); default "
+                         "outputs/reports/<first path, less a leading results/ or outputs/>")
+    ap.add_argument("--last-n", type=_positive("--last-n"), default=stats.LAST_N,
                     help="targets at the end of each run that the summaries use (>= 1)")
-    ap.add_argument("--n-boot", type=_positive("--n-boot"), default=10000,
+    ap.add_argument("--n-boot", type=_positive("--n-boot"), default=stats.N_BOOT,
                     help="bootstrap resamples (>= 1)")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--summarize", action="store_true",
@@ -614,13 +836,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for p in done:
             print(f"jlearn-report: wrote {p} ({os.path.getsize(p)} bytes)")
         return 0
-    first = a.paths[0]
-    out = a.out or os.path.join(first if os.path.isdir(first) else os.path.dirname(first),
-                                "report")
+    out = a.out or default_out(a.paths[0])
     cmd = "jlearn-report " + " ".join(sys.argv[1:] if argv is None else list(argv))
     try:
-        written = build(a.paths, out, last_n=a.last_n, n_boot=a.n_boot, plots=not a.no_plots,
-                        command=cmd)
+        written = report(a.paths, out, last_n=a.last_n, n_boot=a.n_boot, plots=not a.no_plots,
+                         command=cmd)
     except (ReportError, results.ResultsError) as e:
         print(f"jlearn-report: {e}", file=sys.stderr)
         return 2

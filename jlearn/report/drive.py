@@ -39,11 +39,19 @@ def _replace(tmp: str, path: str) -> str:
 
 def write(cfg, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], out_dir: str) -> str:
     """Write the run's tables and figures into out_dir; returns the Markdown table."""
-    from jlearn.drive import metrics, plots, scenario
+    from jlearn.drive import scenario
 
     recs = records_of(arrays)
+    rows = scenario.phase_tables(cfg, recs, meta["lane_widths"], meta.get("seed_ids"))
+    return write_rows(cfg, rows, recs, meta, out_dir)
+
+
+def write_rows(cfg, rows, recs, meta: Mapping[str, Any], out_dir: str, figures: bool = True) -> str:
+    """`write` from the metric rows of every phase and seed and the frame records of at least
+    the first seed (what a summary keeps, jlearn.results); returns the Markdown table."""
+    from jlearn.drive import metrics, plots, scenario
+
     seed_ids = meta.get("seed_ids")
-    rows = scenario.phase_tables(cfg, recs, meta["lane_widths"], seed_ids)
     table_rows = rows + (scenario.mean_rows(rows, cfg) if int(meta["seeds"]) > 1 else [])
     md = metrics.to_markdown(table_rows)
     results.save_text(os.path.join(out_dir, "metrics.md"), md)
@@ -61,6 +69,8 @@ def write(cfg, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], out_di
                                     "backend", "date") if k in meta}
     results.save_text(os.path.join(out_dir, "run.json"),
                       json.dumps(summary, indent=1, default=str))
+    if not figures:
+        return md
     first = int(seed_ids[0]) if seed_ids else 0
     grounds = {ph.name: scenario.ground_of(cfg, ph, first) for ph in cfg.phases}
     pid = os.getpid()

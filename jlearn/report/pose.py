@@ -14,12 +14,12 @@ arrays of shape (S, R, T) per target (S noise levels, R runs, T targets); a *cel
 - near-singular targets (jobs with singular: true): success rate and movements of each
   method beside the DLS oracle with the true Jacobian (its success and iterations).
 
-`python -m jlearn.report.pose PATH...` rebuilds a report from job or sweep folders.
+`jlearn-report PATH...` rebuilds a report from job or sweep folders (jlearn.report reads
+the metadata and calls `build`).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -30,8 +30,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 
 from jlearn import results, stats
-from jlearn.report import (ReportError, find_results, load_job, to_markdown, write_atomically,
-                           write_csv, write_markdown)
+from jlearn.report import (ALPHA, ReportError, check_numbers, check_out, find_results, load_job,
+                           run_test, to_markdown, unique_names, write_atomically, write_csv,
+                           write_markdown)
 
 EXPERIMENT = "reach_pose"
 PER_TARGET = ("moves", "probes", "pos_error", "ang_error", "true_pos_error", "true_ang_error",
@@ -196,7 +197,7 @@ def _window(c: Cell) -> int:
     return max(4, len(c.cfg["cluster_angles"]))
 
 
-def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dict[str, list]:
+def tables(cells: Sequence[Cell], last_n: int = stats.LAST_N, n_boot: int = stats.N_BOOT) -> Dict[str, list]:
     """The report's tables as lists of row dicts: tp, precision, tests, and recalibration /
     singular where the jobs have a change / near-singular targets."""
     tp, prec, tests, recal, sing = [], [], [], [], []
@@ -284,17 +285,17 @@ def tables(cells: Sequence[Cell], last_n: int = 100, n_boot: int = 10000) -> Dic
     return out
 
 
-def verdicts(test_rows: Sequence[dict], alpha: float = 0.01) -> List[str]:
+def verdicts(test_rows: Sequence[dict], alpha: float = ALPHA) -> List[str]:
+    """One line per pair of methods, decided by the tests whose unit is the run
+    (`jlearn.report.run_test`); Welch on the pooled targets shown beside."""
     lines = []
     for r in test_rows:
-        p = r["paired_p"]
-        sig = (not np.isnan(p)) and p < alpha
-        what = ("no significant difference" if not sig else
-                f"{r['b']} needs fewer movements" if r["diff"] > 0 else f"{r['b']} needs MORE movements")
+        v = run_test(r, alpha)
+        what = ("no significant difference" if not v["significant"] else
+                f"{r['b']} needs fewer movements" if v["lower"] else f"{r['b']} needs MORE movements")
         lines.append(f"- noise {r['noise']} ({r['sigma']:g}): {r['a']} {r['mean_a']:.2f} vs {r['b']} "
-                     f"{r['mean_b']:.2f} movements per target (last targets): {what} (paired t "
-                     f"p = {_p(p)}, Wilcoxon p = {_p(r['wilcoxon_p'])}, Welch p = {_p(r['welch_p'])}, "
-                     f"{r['n_pairs']} paired runs).")
+                     f"{r['mean_b']:.2f} movements per target (last targets): **{what}** "
+                     f"({v['text']}; Welch on pooled targets p = {_p(r['welch_p'])}).")
     return lines or ["- (no pairs of methods to compare)"]
 
 
@@ -305,7 +306,7 @@ def _p(v) -> str:
 # --------------------------------------------------------------------------- figures
 
 
-def _figures(cells: Sequence[Cell], out_dir: str) -> List[str]:
+def _figures(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -316,8 +317,9 @@ def _figures(cells: Sequence[Cell], out_dir: str) -> List[str]:
     made = []
     by_noise: Dict[str, List[Cell]] = {}
     for c in cells:
-        by_noise.setdefault(c.noise, []).append(c)
-    for noise, cs in by_noise.items():
+        by_noise.setdefault(f"{c.noise} ({c.sigma:g} m)", []).append(c)
+    names = unique_names([f"moves_{cs[0].noise}" for cs in by_noise.values()])
+    for (noise, cs), fname in zip(by_noise.items(), names):
         fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
         for c in cs:
             col = plots.color_of(c.name)
@@ -340,18 +342,17 @@ def _figures(cells: Sequence[Cell], out_dir: str) -> List[str]:
         axes[1].set_yscale("log")
         axes[1].set_xlabel("Evaluation point ID")
         cap = cs[0].cfg["max_moves"]
-        axes[0].set_title(f"Pose reaching, noise {noise} ({cs[0].sigma:g} m), max_moves {cap}")
+        axes[0].set_title(f"Pose reaching, noise {noise}, max_moves {cap}")
         for ax in axes:
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-        path = os.path.join(out_dir, f"moves_{noise}.png")
+        path = os.path.join(out_dir, f"{fname}.png")
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         made.append(path)
-    T = cells[0].a["moves"].shape[1]
     made.append(plots.run_means({k: [(c.name, c.a["moves"]) for c in v] for k, v in by_noise.items()},
-                                os.path.join(out_dir, "run_means.png"), min(100, T - T // 2),
+                                os.path.join(out_dir, "run_means.png"), last_n,
                                 int(cells[0].cfg["max_moves"])))
     return made
 
@@ -366,7 +367,7 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
         write_csv(os.path.join(out_dir, f"{name}.csv"), rows)
         with open(os.path.join(out_dir, f"{name}.md"), "w") as f:
             f.write(to_markdown(rows))
-    figs = _figures(cells, out_dir) if plots else []
+    figs = _figures(cells, out_dir, last_n) if plots else []
     c0 = cells[0].cfg
     T = cells[0].a["moves"].shape[1]
     sl = stats.last_n_slice(T, last_n)
@@ -398,9 +399,10 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
         to_markdown(tabs["precision"]),
         "## Paired tests on the last targets",
         "",
-        "diff = mean(a) - mean(b) (> 0: b needs fewer movements); paired t / Wilcoxon / "
-        "bootstrap CI on per-seed differences of per-run means (same initial set, targets and "
-        "noise draws), Welch on pooled counts.",
+        "diff = mean(a) - mean(b) (> 0: b needs fewer movements); paired t and Wilcoxon (both "
+        "p < 0.01 for a significant difference) and the bootstrap CI on per-seed differences of "
+        "per-run means (same initial set, targets and noise draws) decide; Welch on pooled "
+        "counts is shown beside them (its unit is the target).",
         "",
         to_markdown(tabs["tests"]),
         "",
@@ -422,40 +424,19 @@ def _write_all(cells: Sequence[Cell], out_dir: str, last_n: int, n_boot: int, pl
     return write_markdown(out_dir, md, figs)
 
 
-def build(paths: Sequence[str], out_dir: str, last_n: int = 100, n_boot: int = 10000,
+def build(paths: Sequence[str], out_dir: str, last_n: int = stats.LAST_N, n_boot: int = stats.N_BOOT,
           plots: bool = True, command: Optional[str] = None) -> Dict[str, str]:
     """Write report.md, the tables (.csv, .md) and figures into out_dir (built in a
-    temporary folder beside it and renamed into place)."""
-    if int(last_n) < 1:
-        raise ReportError(f"last_n must be >= 1, got {last_n!r}")
-    if int(n_boot) < 1:
-        raise ReportError(f"n_boot must be >= 1, got {n_boot!r}")
+    temporary folder beside it and renamed into place; `jlearn.report.check_out`)."""
+    check_numbers(last_n, n_boot)
+    check_out(out_dir)
     cells = load_cells(paths)
     return write_atomically(out_dir, lambda tmp, srcs: _write_all(
-        cells, tmp, last_n, n_boot, plots,
-        command or "python -m jlearn.report.pose " + " ".join(paths), srcs),
+        cells, tmp, last_n, n_boot, plots, command or "jlearn-report " + " ".join(paths), srcs),
         [c.source for c in cells])
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jlearn.report.pose",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("paths", nargs="+", help="results.npz files, job folders or sweep folders")
-    ap.add_argument("--out", default=None, help="output folder (default: <first path>/report)")
-    ap.add_argument("--last-n", type=int, default=100)
-    ap.add_argument("--n-boot", type=int, default=10000)
-    ap.add_argument("--no-plots", action="store_true")
-    a = ap.parse_args(argv)
-    first = a.paths[0]
-    out = a.out or os.path.join(first if os.path.isdir(first) else os.path.dirname(first), "report")
-    try:
-        written = build(a.paths, out, last_n=a.last_n, n_boot=a.n_boot, plots=not a.no_plots)
-    except (ReportError, results.ResultsError) as e:
-        print(f"jlearn.report.pose: {e}", file=sys.stderr)
-        return 2
-    print(f"jlearn.report.pose: wrote {written['report.md']}")
-    return 0
+if __name__ == "__main__":  # the same as jlearn-report
+    from jlearn.report import main
 
-
-if __name__ == "__main__":
     sys.exit(main())

@@ -26,6 +26,7 @@ from scipy import stats as st
 
 LAST_N = 100  # the chapter's "last 100 evaluation points"
 N_BOOT = 10000  # bootstrap resamples of every CI
+BOOT_BATCH = 1 << 24  # resampled values held at once by a bootstrap
 
 
 def last_n_slice(n_targets: int, last_n: int = LAST_N) -> slice:
@@ -54,13 +55,17 @@ def quartiles(x: np.ndarray) -> np.ndarray:
 
 def bootstrap_ci(x: np.ndarray, n_boot: int = N_BOOT, level: float = 0.95,
                  seed: int = 0) -> np.ndarray:
-    """Percentile bootstrap CI of the mean of the 1-D sample x (scipy.stats.bootstrap)."""
+    """Percentile bootstrap CI of the mean of the 1-D sample x (scipy.stats.bootstrap); the
+    resamples are drawn in batches of at most BOOT_BATCH values, so that memory does not grow
+    with n_boot."""
     x = np.asarray(x, dtype=float).reshape(-1)
     if x.size < 2 or np.all(x == x[0]):
         m = x.mean() if x.size else np.nan
         return np.array([m, m]) if x.size >= 2 else np.array([np.nan, np.nan])
+    batch = None if int(n_boot) * x.size <= BOOT_BATCH else max(1, BOOT_BATCH // x.size)
     res = st.bootstrap((x,), np.mean, n_resamples=n_boot, confidence_level=level,
-                       method="percentile", random_state=np.random.default_rng(seed))
+                       method="percentile", random_state=np.random.default_rng(seed),
+                       batch=batch)
     return np.array([res.confidence_interval.low, res.confidence_interval.high])
 
 

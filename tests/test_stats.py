@@ -165,3 +165,11 @@ def test_bad_n_boot_is_a_clear_error():
         stats.summarize(m, m > 0, np.zeros(4, int), n_boot=0)
     with pytest.raises(ValueError, match="n_boot must be >= 1, got -2"):
         stats.compare(m, m, n_boot=-2)
+
+
+def test_bootstrap_in_batches_equals_one_draw(monkeypatch):
+    """Many resamples are drawn in batches (bounded memory) with the same numbers."""
+    x = np.random.default_rng(3).normal(size=37)
+    whole = stats.bootstrap_ci(x, n_boot=5000, seed=2)
+    monkeypatch.setattr(stats, "BOOT_BATCH", 37 * 64)
+    np.testing.assert_array_equal(stats.bootstrap_ci(x, n_boot=5000, seed=2), whole)

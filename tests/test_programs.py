@@ -129,12 +129,14 @@ SCRIPT = textwrap.dedent("""
 
 def test_a_new_process_loads_the_program_with_its_lapack_kernels(tmp_path):
     """Across processes: one fills JAX's own cache with the program, the next keeps its own
-    copy (compiled afresh), the last loads it, traces nothing and runs its LAPACK call."""
+    copy (compiled afresh), the last loads it, traces nothing and runs its LAPACK call. On
+    the CPU backend (programs are kept there only), also on a machine with an accelerator."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
 
     def run(mode):
         r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), mode], cwd=root,
-                           capture_output=True, text=True, timeout=300)
+                           env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-3000:]
         return [ln for ln in r.stdout.splitlines() if ln.startswith("traces")][0].split()
 

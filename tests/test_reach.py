@@ -389,6 +389,10 @@ def test_batch_shapes_and_invariants(learnt):
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "reach_lwpr_golden.npz")
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu",
+                    reason="recorded on the CPU backend: a GPU's float64 rounds otherwise (its own "
+                    "sin, cos and exp, other orders of sums), which these exploring runs carry "
+                    "into other movement counts (8 of the 144 on an H200)")
 def test_lwpr_through_the_learner_interface_keeps_its_numbers(learnt):
     """The protocol calls jlearn.learner only; with learner=lwpr every array of these runs
     equals the one recorded from the protocol that called jlearn.lwpr directly

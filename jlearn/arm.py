@@ -24,10 +24,14 @@ radian) so that both halves share one unit.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import math
 import os
+import re
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -36,9 +40,30 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from jlearn import pose as so3
+
+# What mujoco.mjx prints on import when its optional Warp backend is not installed.
+_NO_WARP = re.compile(r"Failed to import (mujoco_)?warp: No module named '(warp|mujoco_warp)'")
+
+
+def _import_mjx():
+    """mujoco.mjx, imported with exactly its "no Warp installed" lines dropped from stdout
+    (anything else it prints passes, a Warp that fails to load included)."""
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            from mujoco import mjx
+    finally:
+        for line in buf.getvalue().splitlines(keepends=True):
+            if not _NO_WARP.fullmatch(line.strip()):
+                sys.stdout.write(line)
+    return mjx
+
+
+mjx = _import_mjx()
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 DEFAULT_SITES = ("tip", "tool")  # tip_site=None takes the first of these the model has

@@ -1,6 +1,9 @@
 """jlearn.arm against closed-form planar kinematics (float64 NumPy references)."""
 
 import math
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -479,3 +482,19 @@ def test_kuka_bad_inputs_raise_naming_the_value(kuka, tmp_path):
     assert A.load(camera, tip_site="camera").tip_site == "camera"
     with pytest.raises(ValueError, match="pose 6-vectors"):
         A.pose_error(jnp.zeros(3), jnp.zeros(6), 0.1)
+
+
+def test_importing_arm_drops_only_the_missing_warp_lines():
+    """`from jlearn import arm` prints nothing of MJX's "no Warp installed" lines; another
+    Warp failure would still show."""
+    lines = ("Failed to import warp: No module named 'warp'\n"
+             "Failed to import mujoco_warp: No module named 'warp'\n"
+             "Failed to import warp: CUDA driver error\n")
+    kept = [ln for ln in lines.splitlines(True) if not A._NO_WARP.fullmatch(ln.strip())]
+    assert kept == ["Failed to import warp: CUDA driver error\n"]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(A.__file__)))
+    r = subprocess.run([sys.executable, "-c", "from jlearn import arm; print('imported')"],
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONPATH": root})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout == "imported\n" and "Failed to import" not in r.stderr

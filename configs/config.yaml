@@ -18,11 +18,16 @@ defaults:
   - lwpr: reach
   - mlp: reach_schema
   - experiment: reach
+  - override hydra/job_logging: stdout  # a job's log on the console only: no <job>/app.log
 
 sweep_name: paper
 
 hydra:
   mode: MULTIRUN
+  job_logging:
+    formatters:
+      simple:
+        format: '[%(asctime)s][%(name)s][%(levelname)s] - %(message)s'
   sweeper:
     params:
       method: lm,naive,integrated,integrated_once,integrated_model
@@ -82,6 +87,9 @@ hydra:
       in its own loop (lanes=loop); lanes=auto (default) loops for the learning methods on
       a CPU, the loops split over its cores (one host thread each), and runs lockstep
       elsewhere (jlearn.lanes).
+
+      Progress bars (jobs, targets) are drawn where stderr is a terminal, unless
+      progress=false; a redirected log gets none.
 
       Resume: rerun the same command and jobs whose results pass their checks (same
       config and code, shapes, value sanity) are skipped; a failing file is redone and

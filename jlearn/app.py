@@ -19,7 +19,6 @@ dataclass is built, before anything compiles.
 import contextlib
 import dataclasses
 import functools
-import io
 import json
 import os
 import re
@@ -35,7 +34,7 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from jlearn import plain, results, stats
 
@@ -57,8 +56,6 @@ BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"
 # Nodes that change neither the numbers nor the job's identity (not in the signature).
 NEUTRAL_KEYS = ("hydra", "progress", "report", "jax", "resume", "out", "sweep_name",
                 "lock_timeout", "lanes")
-# The message mujoco.mjx prints when its optional Warp backend is not installed.
-_NO_WARP = re.compile(r"Failed to import (mujoco_)?warp: No module named '(warp|mujoco_warp)'")
 
 
 class ConfigError(ValueError):
@@ -68,20 +65,6 @@ class ConfigError(ValueError):
 def _check(ok: bool, name: str, value: Any, want: str) -> None:
     if not ok:
         raise ConfigError(f"{name} must be {want}, got {value!r}")
-
-
-def import_mjx() -> None:
-    """Import mujoco.mjx, dropping exactly its "no Warp installed" lines (other output passes)."""
-    if "mujoco.mjx" in sys.modules:
-        return
-    buf = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(buf):
-            import mujoco.mjx  # noqa: F401
-    finally:
-        for line in buf.getvalue().splitlines(keepends=True):
-            if not _NO_WARP.fullmatch(line.strip()):
-                sys.stdout.write(line)
 
 
 # --------------------------------------------------------------------------- app settings
@@ -248,7 +231,6 @@ build_dataclass = plain.build
 
 
 def _experiment_class(kind: str) -> type:
-    import_mjx()
     if kind == "reach":
         from jlearn import reach
 
@@ -331,7 +313,7 @@ class JLearnConf:
     jax: JaxConf = field(default_factory=JaxConf)
     sweep_name: str = "paper"
     out: str = "outputs/${experiment.name}/${sweep_name}"  # where the jobs and report go
-    progress: bool = True
+    progress: bool = True  # progress bars, drawn only where stderr is a terminal
     lanes: str = "auto"  # how a job's runs advance: auto | vmap | loop (jlearn.lanes)
     resume: bool = True  # skip a job whose results (same config and code) pass the checks
     lock_timeout: float = -1.0  # seconds to wait for a job folder another process holds; -1: wait
@@ -371,8 +353,35 @@ def _plain(node) -> Dict[str, Any]:
     return OmegaConf.to_container(node, resolve=True) if node is not None else {}
 
 
+def no_key(where: str, name: str, keys) -> str:
+    """The message for a key `name` that node `where` ('' the top) lacks: the keys it has."""
+    return (f"{where or 'the config'} has no key {name!r}; "
+            f"its keys: {', '.join(map(str, keys))}")
+
+
+def check_keys(node: Any, path: str = "") -> None:
+    """ConfigError for a key that a `+KEY=VALUE` override added to a schema node (the
+    experiments' dataclasses would drop it unread)."""
+    if isinstance(node, ListConfig):
+        for i, v in enumerate(node):
+            check_keys(v, f"{path}[{i}]")
+        return
+    if not isinstance(node, DictConfig):
+        return
+    cls = OmegaConf.get_type(node)
+    known = [f.name for f in dataclasses.fields(cls)] if dataclasses.is_dataclass(cls) else None
+    for k, v in node.items_ex(resolve=False):
+        if not path and k == "hydra":
+            continue
+        if known is not None and k not in known:
+            raise ConfigError(f"{path}{'.' if path else ''}{k}: {no_key(path, k, known)}")
+        check_keys(v, f"{path}{'.' if path else ''}{k}")
+
+
 def validate(cfg: DictConfig) -> None:
-    """Check the app's own values (noise, report, jax, the extras); raises ConfigError."""
+    """Check the app's own values (noise, report, jax, the extras) and that every key is a
+    schema's; raises ConfigError."""
+    check_keys(cfg)
     kind = _kind(cfg)
     NoiseConf(**_plain(cfg.noise))
     ReportConf(**_plain(cfg.report))
@@ -664,6 +673,12 @@ def setup_jax(jc: JaxConf, launcher: Optional[str] = None, kind: Optional[str] =
         jax.config.update("jax_compilation_cache_dir", path)
 
 
+def show_progress(enabled: bool) -> bool:
+    """Whether to draw progress bars: `progress` is on and stderr, where tqdm draws, is a
+    terminal (a redirected log gets no escape codes)."""
+    return bool(enabled) and sys.stderr.isatty()
+
+
 def _progress_bar(desc: str, enabled: bool):
     from tqdm.auto import tqdm
 
@@ -693,24 +708,59 @@ def finished(path: str, sig: Dict[str, Any], expect: Dict[str, Any], label: str)
     return True
 
 
+class LockTimeout(TimeoutError):
+    """A job folder's lock was still held by another process when lock_timeout ran out."""
+
+
+def _lock_file(path: str) -> Optional[int]:
+    """A descriptor holding the exclusive flock of the file at `path` (created if absent), or
+    None while another process holds it. A holder removes the file before it unlocks
+    (job_lock), so a descriptor locked after that is of a file no longer at `path`: it is
+    dropped and the file there now is tried."""
+    import fcntl
+
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            here = os.path.samestat(os.fstat(fd), os.stat(path))
+        except FileNotFoundError:
+            here = False
+        if here:
+            return fd
+        os.close(fd)
+
+
 @contextlib.contextmanager
-def job_lock(out_dir: str, timeout: float = -1.0):
-    """Hold the job folder's lock; a second process waits (timeout s, -1: for ever) and says so.
+def job_lock(out_dir: str, timeout: float = -1.0, poll: float = 0.05):
+    """Hold the job folder's lock file (LOCK_FILE) while the block runs and remove it after; a
+    second process waits (timeout s, -1: for ever) and says so.
 
-    Raises filelock.Timeout when the wait runs out."""
-    import filelock
-
+    Raises LockTimeout when the wait runs out."""
     os.makedirs(out_dir, exist_ok=True)
-    lock = filelock.FileLock(os.path.join(out_dir, LOCK_FILE))
-    try:
-        lock.acquire(timeout=0)
-    except filelock.Timeout:
+    path = os.path.join(out_dir, LOCK_FILE)
+    fd = _lock_file(path)
+    if fd is None:
         log(f"{out_dir} is being written by another process; waiting for it")
-        lock.acquire(timeout=timeout)
+        deadline = None if timeout < 0 else time.monotonic() + timeout
+        while fd is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise LockTimeout(f"{out_dir}: another process still holds it after {timeout} s")
+            time.sleep(poll)
+            fd = _lock_file(path)
     try:
         yield
     finally:
-        lock.release()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)  # before unlocking (_lock_file)
+        os.close(fd)  # unlocks
 
 
 def reach_expect(cfg: DictConfig, rcfg) -> Dict[str, Any]:
@@ -749,9 +799,10 @@ def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
     e = cfg.experiment
     keys, ids = run_keys(e.seed, e.first_run, e.runs)
     sigmas = np.asarray(cfg.noise.levels, dtype=float)
-    bar, progress = _progress_bar(f"{label} targets", cfg.progress)
+    shown = show_progress(cfg.progress)
+    bar, progress = _progress_bar(f"{label} targets", shown)
     t0 = time.time()
-    res = run_batch(ecfg, keys, sigmas, progress=progress if cfg.progress else None,
+    res = run_batch(ecfg, keys, sigmas, progress=progress if shown else None,
                     lanes=cfg.lanes)
     arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
     elapsed = time.time() - t0
@@ -888,16 +939,13 @@ def run_job(cfg: DictConfig) -> Dict[str, Any]:
     kind = _kind(cfg)
     validate(cfg)
     setup_jax(JaxConf(**_plain(cfg.jax)), kind=kind)  # before anything starts a backend
-    import_mjx()
     out_dir = job_dir(cfg)
-    import filelock
-
     try:
         with job_lock(out_dir, float(cfg.lock_timeout)):
             if kind == "reach_pose":
                 return run_reach_pose(cfg, out_dir)
             return run_reach(cfg, out_dir) if kind == "reach" else run_drive(cfg, out_dir)
-    except filelock.Timeout:
+    except LockTimeout:
         log(f"{out_dir}: another process still holds it after {cfg.lock_timeout} s; skipped")
         return {"skipped": True, "path": out_dir, "locked": True}
 
@@ -966,7 +1014,8 @@ class JLearnCallback(Callback):
             experiment_config(config)
         except ConfigError as e:
             raise SystemExit(f"jlearn: invalid config: {e}") from None
-        if config.hydra.launcher.get("_target_") == BASIC_LAUNCHER and config.progress:
+        if config.hydra.launcher.get("_target_") == BASIC_LAUNCHER and show_progress(
+                config.progress):
             from tqdm.auto import tqdm
 
             self._bar = tqdm(total=count_jobs(config), desc="jobs", unit="job", position=0)
@@ -1033,6 +1082,43 @@ def hydra_main(cfg: DictConfig) -> Dict[str, Any]:
         raise ConfigError(str(e)) from None
 
 
+def unknown_key_message(cfg: DictConfig, key: str, override: str) -> str:
+    """What an override of `key`, which the composed `cfg` lacks, gets told: the keys that
+    exist where it points."""
+    parent, _, name = key.rpartition(".")
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    return f"jlearn: {override}: {no_key(parent, name, node.keys() if isinstance(node, DictConfig) else ())}"
+
+
+@contextlib.contextmanager
+def unknown_keys_named():
+    """Within it, a command-line override of a key the config lacks fails naming the keys
+    that exist there (Hydra's own message suggests `+KEY=VALUE`, which the schemas reject
+    too)."""
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra.errors import ConfigCompositionException
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    apply = ConfigLoaderImpl._apply_overrides_to_config
+
+    def named(overrides, cfg):
+        try:
+            apply(overrides, cfg)
+        except ConfigCompositionException as e:
+            key = getattr(e.__cause__, "full_key", None)
+            if not isinstance(e.__cause__, (ConfigAttributeError, ConfigKeyError)) or not key:
+                raise
+            line = next((o.input_line for o in overrides if o.key_or_group == key
+                         or o.key_or_group.startswith(key + ".")), key)
+            raise ConfigCompositionException(unknown_key_message(cfg, key, line)) from None
+
+    ConfigLoaderImpl._apply_overrides_to_config = staticmethod(named)
+    try:
+        yield
+    finally:
+        ConfigLoaderImpl._apply_overrides_to_config = staticmethod(apply)
+
+
 # The named sweeps' folder on the config search path (Hydra's --config-dir); a -cd of the
 # user's, later on the command line, replaces it.
 SWEEPS_ARGS = ["--config-dir", SWEEPS_DIR]
@@ -1043,7 +1129,8 @@ def main() -> None:
     that `jlearn -cn NAME` runs the sweep NAME from any folder (in a checkout `-cd sweeps -cn
     NAME` too)."""
     sys.argv[1:1] = SWEEPS_ARGS
-    hydra_main()
+    with unknown_keys_named():
+        hydra_main()
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ stand-in for `reach.run_batch` (arrays of the right shapes), so nothing compiles
 import dataclasses
 import itertools
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -285,7 +286,8 @@ def _cli(*args, timeout=180):
 
 
 @pytest.mark.parametrize("override,message", [
-    ("experiment.tool=1", "Key 'tool' not in 'ReachExperimentSchema'"),
+    ("experiment.n_targets=5", "jlearn: experiment.n_targets=5: experiment has no key "
+     "'n_targets'; its keys: name, runs, seed, first_run, precision, tol,"),
     ("method=newton", "Could not find 'method/newton'"),
     ("experiment.tol=-1", "jlearn: invalid config: experiment.tol: ReachConfig.tol=-1.0"),
 ])
@@ -293,8 +295,28 @@ def test_bad_overrides_give_a_clear_message(tmp_path, override, message):
     r = _cli(override, f"out={tmp_path}")
     assert r.returncode != 0
     assert message in r.stderr
-    assert "Traceback" not in r.stderr
+    assert "Traceback" not in r.stderr and "To append to your config" not in r.stderr
     assert not list(tmp_path.rglob(results.RESULTS_FILE))
+
+
+def test_an_unknown_key_is_told_the_keys_there():
+    """Set or added (`+`), a key that its node lacks fails naming the node's keys, before
+    anything runs."""
+    from hydra.errors import ConfigCompositionException
+
+    with app.unknown_keys_named():
+        with pytest.raises(ConfigCompositionException,
+                           match=r"lwpr.init_d=1: lwpr has no key 'init_d'; its keys: max_rfs, "):
+            _compose(["lwpr.init_d=1"])
+        with pytest.raises(ConfigCompositionException, match=r"the config has no key 'runs'"):
+            _compose(["runs=2"])
+    for added, msg in (("+experiment.n_targets=5", "experiment.n_targets: experiment has no "
+                        "key 'n_targets'; its keys: name, runs, seed, first_run, precision"),
+                       ("+noise.level=0.1", "noise.level: noise has no key 'level'; its keys: "
+                        "levels, labels"),
+                       ("+zzz=1", "zzz: the config has no key 'zzz'; its keys: experiment,")):
+        with pytest.raises(app.ConfigError, match=re.escape(msg)):
+            app.experiment_config(_compose([added]))
 
 
 def test_help_describes_jlearn_and_hides_schemas():
@@ -313,21 +335,6 @@ def test_help_describes_jlearn_and_hides_schemas():
     assert "jlearn -cn NAME" in out  # and every named sweep
     for sweep in (f[:-5] for f in os.listdir(SWEEPS) if f.endswith(".yaml")):
         assert sweep in out, sweep
-
-
-def test_import_mjx_drops_only_the_missing_warp_lines(capsys):
-    import contextlib
-    import io
-
-    buf = io.StringIO()
-    lines = ("Failed to import warp: No module named 'warp'\n"
-             "Failed to import mujoco_warp: No module named 'warp'\n"
-             "Failed to import warp: CUDA driver error\n")
-    kept = [ln for ln in lines.splitlines(True) if not app._NO_WARP.fullmatch(ln.strip())]
-    assert kept == ["Failed to import warp: CUDA driver error\n"]
-    with contextlib.redirect_stdout(buf):
-        app.import_mjx()
-    assert "Failed to import warp: No module named" not in buf.getvalue()
 
 
 def test_signature_is_config_and_code(monkeypatch):
@@ -377,6 +384,33 @@ def fake_batch(monkeypatch):
 
     monkeypatch.setattr(reach, "run_batch", run_batch)
     return calls
+
+
+@pytest.mark.parametrize("tty,progress,drawn", [(False, True, False), (True, True, True),
+                                                 (True, False, False)])
+def test_progress_bars_only_on_a_terminal(tmp_path, monkeypatch, tty, progress, drawn):
+    """progress=true draws the bar only where stderr is a terminal (no escape codes in a
+    redirected log); progress=false never."""
+    import io
+
+    callbacks = []
+
+    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto"):
+        callbacks.append(progress)
+        if progress is not None:
+            progress(1, cfg.n_targets)
+        return reach.ReachResult(**fake_arrays(len(sigmas), len(keys), cfg.n_targets,
+                                               cfg.max_moves, cfg.tol))
+
+    monkeypatch.setattr(reach, "run_batch", run_batch)
+    err = io.StringIO()
+    err.isatty = lambda: tty
+    monkeypatch.setattr(sys, "stderr", err)
+    cfg = _compose([*(o for o in TINY if not o.startswith("progress=")), "method=naive",
+                    f"progress={str(progress).lower()}"])
+    app.run_reach(cfg, str(tmp_path / "job"))
+    assert (callbacks[0] is not None) == drawn
+    assert ("naive targets" in err.getvalue()) == drawn
 
 
 def _job(tmp_path, extra=()):
@@ -463,9 +497,31 @@ def test_a_locked_job_folder_waits_then_resumes(tmp_path, fake_batch, capsys):
     assert "being written by another process; waiting" in capsys.readouterr().out
 
 
-def test_a_lock_timeout_gives_up_with_a_message(tmp_path):
-    import filelock
+def test_a_job_lock_excludes_and_leaves_no_file(tmp_path):
+    """Writers contending for one folder hold it one at a time (each removes the lock file
+    before unlocking, and a waiter that locked a removed file tries again), and the folder
+    keeps no lock file after them."""
+    d = str(tmp_path / "job")
+    inside, overlaps = [], []
 
+    def writer():
+        for _ in range(8):
+            with app.job_lock(d, poll=0.001):
+                inside.append(1)
+                overlaps.append(len(inside))
+                time.sleep(0.002)
+                inside.pop()
+
+    threads = [threading.Thread(target=writer) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(overlaps) == 32 and max(overlaps) == 1
+    assert os.listdir(d) == []
+
+
+def test_a_lock_timeout_gives_up_with_a_message(tmp_path):
     d = str(tmp_path / "job")
     entered, release = threading.Event(), threading.Event()
 
@@ -478,7 +534,7 @@ def test_a_lock_timeout_gives_up_with_a_message(tmp_path):
     t.start()
     entered.wait(5)
     try:
-        with pytest.raises(filelock.Timeout):
+        with pytest.raises(app.LockTimeout):
             with app.job_lock(d, timeout=0.2):
                 pass
     finally:

@@ -64,6 +64,7 @@ def check_jobs(d):
         assert meta["max_moves"] == 10 and meta["sigmas"] == [0.005, 0.03, 0.06]
         assert meta["method"] == label and meta["run_ids"] == [0, 1]
         assert meta["precision"] == "float64"
+        assert not {app.LOCK_FILE, "app.log"} & set(os.listdir(os.path.dirname(p)))
         cfg = open(os.path.join(os.path.dirname(p), app.CONFIG_FILE)).read()
         assert f"name: {label}" in cfg and "max_moves: 10" in cfg
     # common random numbers: both methods of a run see the same targets

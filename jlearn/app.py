@@ -793,6 +793,13 @@ def _save_job(cfg: DictConfig, out_dir: str, path: str, arrays, meta, problems, 
     results.save_summary(out_dir, arrays, meta, rows)
 
 
+def _keep_summary(out_dir: str, arrays, meta, rows_of=None) -> None:
+    """A finished job's summary, written again where it is missing or not of its full file
+    (rows_of: a driving job's metric rows, computed only then)."""
+    if not results.summary_current(out_dir, meta):
+        results.save_summary(out_dir, arrays, meta, rows_of() if rows_of else None)
+
+
 def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
     """A reaching job's runs: (keys, run ids, sigmas, arrays, seconds) of
     run_batch(ecfg, keys, sigmas) with the job's keys, noise levels, progress bar and lanes."""
@@ -820,6 +827,7 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     expect = reach_expect(cfg, rcfg)
     label = cfg.method.name
     if cfg.resume and finished(path, sig, expect, label):
+        _keep_summary(out_dir, *results.load(path))
         log(f"{label}: finished results in {path}, skipped")
         return {"skipped": True, "path": path}
     import jax
@@ -863,7 +871,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     label = cfg.method.name
     if cfg.resume and os.path.exists(path):
         try:
-            pose_report.validate(path, sig, expect)
+            _keep_summary(out_dir, *pose_report.validate(path, sig, expect))
             log(f"{label}: finished results in {path}, skipped")
             return {"skipped": True, "path": path}
         except results.ResultsError as err:
@@ -906,6 +914,8 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         expect = {"seeds": int(e.seeds), "frames": scenario.phase_frames(dcfg)}
     if cfg.resume and finished(path, sig, expect, "drive"):
         arrays, meta = results.load(path)
+        _keep_summary(out_dir, arrays, meta, lambda: scenario.phase_tables(
+            dcfg, drive_report.records_of(arrays), meta["lane_widths"], meta.get("seed_ids")))
         table = drive_report.write(dcfg, arrays, meta, out_dir)
         log(f"drive: finished results in {path}, skipped (tables and figures redrawn)")
         return {"skipped": True, "path": path, "table": table}

@@ -367,3 +367,14 @@ def load_summary(path: str) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
         raise ResultsError(f"{path}: " + "; ".join(problems))
     return arrays, meta
 
+
+
+def summary_current(out_dir: str, meta: Mapping[str, Any]) -> bool:
+    """Whether out_dir's summary passes its checks and is of the full file with metadata
+    `meta` (the same signature and date)."""
+    try:
+        _, smeta = load_summary(os.path.join(out_dir, SUMMARY_FILE))
+    except ResultsError:
+        return False
+    return all(json.dumps(smeta.get(k), default=str) == json.dumps(meta.get(k), default=str)
+               for k in ("signature", "date"))

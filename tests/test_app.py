@@ -430,6 +430,9 @@ def test_resume_skips_a_finished_job(tmp_path, fake_batch, capsys):
     assert smeta["signature"] == meta["signature"]
     assert app.run_reach(cfg, d)["skipped"] and len(fake_batch) == 1
     assert "finished results" in capsys.readouterr().out
+    os.remove(os.path.join(d, results.SUMMARY_FILE))  # a finished job writes a missing summary
+    assert app.run_reach(cfg, d)["skipped"] and len(fake_batch) == 1
+    assert results.summary_current(d, meta)
     # another config in the same folder is redone, and the log says why
     cfg2, _ = _job(tmp_path, ["experiment.tol=0.2"])
     assert not app.run_reach(cfg2, d)["skipped"] and len(fake_batch) == 2

@@ -175,6 +175,8 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
     assert len(smeta["rows"]) == 2 * len(meta["frames"])
     np.testing.assert_array_equal(sarr["demo/x"], arrays["demo/x"][:1])
     assert app.run_drive(c, out)["skipped"] and len(calls) == 1
+    os.remove(os.path.join(out, results.SUMMARY_FILE))  # a finished job writes a missing summary
+    assert app.run_drive(c, out)["skipped"] and results.summary_current(out, meta)
     # a file with impossible values is redone, and the log says why
     arrays["demo/mode"][0, 0] = 7
     results.save(os.path.join(out, results.DRIVE_FILE), arrays, meta)

@@ -175,3 +175,13 @@ def test_tracked_results_stay_small():
     big = {f: s for f, s in sizes.items() if s > 1_000_000}
     assert not big, big
     assert sum(sizes.values()) <= 16_000_000, sum(sizes.values())
+
+
+def test_summary_current_is_of_the_full_files_signature_and_date(tmp_path):
+    arrays, meta = _reach(np.random.default_rng(5))
+    meta.update(signature={"code": "a"}, date="2026-01-01 00:00:00")
+    assert not results.summary_current(str(tmp_path), meta)
+    results.save_summary(str(tmp_path), arrays, meta)
+    assert results.summary_current(str(tmp_path), meta)
+    assert not results.summary_current(str(tmp_path), {**meta, "date": "2026-01-02 00:00:00"})
+    assert not results.summary_current(str(tmp_path), {**meta, "signature": {"code": "b"}})

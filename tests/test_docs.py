@@ -109,6 +109,14 @@ def has_step(heads: list[str], step: str) -> bool:
     return any(pat.search(h) for h in heads)
 
 
+def generated(name: str) -> bool:
+    """A name that is a command's output, not a citation: under outputs/ (git-ignored), or
+    with a placeholder folder (`OUTDIR/x.md`, `DIR/report.md`)."""
+    parts = name.split("/")[:-1]
+    return bool(parts) and (parts[0] == "outputs" or any(re.fullmatch(r"[A-Z_]+", p)
+                                                         for p in parts))
+
+
 def resolve(name: str, where: Path, root: Path = ROOT) -> Path | None:
     """The file a cited name means: a path from the repository root or from the citing
     file's folder; a bare name in docs/, the citing folder, or a committed output under
@@ -132,7 +140,7 @@ def citations(path: Path, text: str, root: Path = ROOT):
     of the docs (docs/ names)."""
     t = flat(text)
     docs = root / "docs"
-    names = [m.group(1) for m in _NAME.finditer(t)]
+    names = [m.group(1) for m in _NAME.finditer(t) if not generated(m.group(1))]
     named = sorted({os.path.basename(n) for n in names
                     if (docs / os.path.basename(n)).is_file()
                     and resolve(n, path, root) == docs / os.path.basename(n)})
@@ -234,7 +242,8 @@ def test_parser_reads_the_citation_forms(tmp_path):
     other = pkg / "other.py"  # names no document: its package's
     other.write_text("# (doc, step 9) and algo.md, \"Missing heading\"\n"
                      "# Step 3c: not in the doc\nsee = 'nowhere.md'\n"
-                     "path = f'{name}.md'; p2 = '/tmp/x.md'; g = 'results/*_gpu.md'\n")
+                     "path = f'{name}.md'; p2 = '/tmp/x.md'; g = 'results/*_gpu.md'\n"
+                     "# writes OUTDIR/table_gpu.md and outputs/reports/report.md\n")
     assert problems([good], tmp_path) == []
     names, sections = citations(good, good.read_text(), tmp_path)
     assert names == ["docs/algo.md"]

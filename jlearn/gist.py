@@ -520,7 +520,8 @@ def _gist_sampled(cfg: GistConfig, x):
         r = jnp.fft.ifft2(jax.lax.complex(fold(re), fold(im)))[:, :k, :k]
         mag = jnp.sqrt(r.real * r.real + r.imag * r.imag) * (1.0 / (d * d))
         wp = jnp.asarray(sampled_pooling_weights(cfg, d), dtype)
-        out.append(jnp.einsum("yk,fyl->fkl", wp, mag @ wp))
+        pooled = jnp.matmul(mag, wp, precision=HIGHEST)
+        out.append(jnp.einsum("yk,fyl->fkl", wp, pooled, precision=HIGHEST))
     return jnp.concatenate(out).reshape(-1)
 
 

@@ -210,6 +210,15 @@ def test_sampled_matches_direct_dft(images):
         np.testing.assert_allclose(f, ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
 
 
+def test_sampled_matches_direct_dft_float32(images):
+    """The same in float32, the driving loop's dtype (on a GPU: its products at full
+    precision, not TF32)."""
+    with jax.enable_x64(False):
+        f = np.asarray(GIST(STEPS, jnp.asarray(images[1], jnp.float32)))
+        assert f.dtype == np.float32
+    assert _rel(f, gist.gist_cv(STEPS, images[1])) < 1e-4  # measured 1.7e-5 on a CPU
+
+
 def test_sampled_step_one_is_every_pixel(images, gist_images):
     cfg = gist.GistConfig(sample_steps=(1, 1, 1, 1))
     np.testing.assert_allclose(np.asarray(GIST(cfg, jnp.asarray(images[1]))), gist_images[1],

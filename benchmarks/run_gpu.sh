@@ -64,7 +64,7 @@ for p in $parts; do case $p in
       tests/test_lwpr_fused.py -k compiled_kernel 2>&1 | tail -5 ;;
   lwpr)
     run "$(lim lwpr 150)" $py benchmarks/lwpr_throughput.py --old none --parts b,f \
-      --batches 8192,32768 --steps 1000 --out "$out"
+      --batches 8192,32768 --steps 1000 --rounds 1 --out "$out"
     stamp "$out/lwpr_throughput_gpu.md" lwpr ;;
   profile)
     run "$(lim profile 120)" $py benchmarks/lwpr_profile.py --task cross --batches 1,8192,32768 --out "$out"

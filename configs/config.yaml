@@ -76,12 +76,11 @@ hydra:
       `default` when it has none), the report in <out>/report/. `out=DIR` writes
       elsewhere (the committed references: the commands in results/*/README.md).
 
-      Named sweeps: `jlearn -cn NAME` runs the sweep NAME from any folder (seeds_100,
-      seeds_1000, learners_reach, ablation_wrap, ablation_tol, ablation_fd_h,
-      ablation_w_cut, ablation_init_D, paper_reach, pose_precision, pose_recalibration,
-      pose_singular: sweeps/README.md); in a checkout `-cd sweeps -cn NAME` is the same.
-      `-cd DIR -cn NAME` runs DIR/NAME.yaml, a sweep of your own (`defaults: [config,
-      _self_]` extends this config, as the named sweeps do).
+      Named sweeps: `jlearn -cn NAME` runs the sweep NAME from any folder (e.g. seeds_100,
+      learners_reach, ablation_wrap, pose_precision; sweeps/README.md lists every one, and
+      an installed package holds it in its sweeps folder); in a checkout `-cd sweeps -cn
+      NAME` is the same. `-cd DIR -cn NAME` runs DIR/NAME.yaml, a sweep of your own
+      (`defaults: [config, _self_]` extends this config, as the named sweeps do).
 
       Lanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap) or each
       in its own loop (lanes=loop); lanes=auto (default) loops for the learning methods on

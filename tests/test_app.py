@@ -332,9 +332,10 @@ def test_help_describes_jlearn_and_hides_schemas():
         for opt in _options(group):
             if not opt.endswith("_schema"):
                 assert opt in out, (group, opt)
-    assert "jlearn -cn NAME" in out  # and every named sweep
-    for sweep in (f[:-5] for f in os.listdir(SWEEPS) if f.endswith(".yaml")):
-        assert sweep in out, sweep
+    assert "jlearn -cn NAME" in out and "sweeps/README.md" in out  # which lists every sweep
+    listed = open(os.path.join(SWEEPS, "README.md")).read()
+    for sweep in (f for f in os.listdir(SWEEPS) if f.endswith(".yaml")):
+        assert f"`{sweep}`" in listed, sweep
 
 
 def test_signature_is_config_and_code(monkeypatch):

@@ -1109,7 +1109,10 @@ def unknown_keys_named():
     from hydra.errors import ConfigCompositionException
     from omegaconf.errors import ConfigAttributeError, ConfigKeyError
 
-    apply = ConfigLoaderImpl._apply_overrides_to_config
+    apply = getattr(ConfigLoaderImpl, "_apply_overrides_to_config", None)
+    if apply is None:  # another Hydra: its own message
+        yield
+        return
 
     def named(overrides, cfg):
         try:

@@ -67,6 +67,48 @@ def _check(ok: bool, name: str, value: Any, want: str) -> None:
         raise ConfigError(f"{name} must be {want}, got {value!r}")
 
 
+# What the programs can hold: counts, sizes and indices are int32 inside a program; a PRNG
+# seed is a uint32 (jax.random.PRNGKey(2**32) is PRNGKey(0)); a float a user sets is finite
+# and below FLOAT_MAX in magnitude, so that its square (a cost, a variance) stays finite in
+# float32 as well.
+INT32_MIN, INT32_MAX = -2**31, 2**31 - 1
+UINT32_MAX = 2**32 - 1
+FLOAT_MAX = 1e15
+SEED_KEYS = ("experiment.seed", "experiment.texture_seed")
+
+
+def _number_problem(key: str, v: Any) -> Optional[str]:
+    """Why the scalar v of `key` cannot be held (None if it can)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    if isinstance(v, int):
+        lo, hi, what = ((0, UINT32_MAX, "a PRNG seed (uint32)") if key in SEED_KEYS
+                        else (INT32_MIN, INT32_MAX, "an int32 (what the programs count in)"))
+        return None if lo <= v <= hi else f"an integer in [{lo}, {hi}], {what}"
+    if not np.isfinite(v) or abs(v) > FLOAT_MAX:
+        return f"a finite number of magnitude <= {FLOAT_MAX:g}"
+    return None
+
+
+def check_ranges(values: Any, key: str = "") -> None:
+    """Every number of a config tree (nested dicts and lists, as OmegaConf.to_container
+    gives them) within what the programs hold; ConfigError naming the key and its value."""
+    if isinstance(values, dict):
+        for k, v in values.items():
+            if k != "hydra":
+                check_ranges(v, f"{key}.{k}" if key else str(k))
+    elif isinstance(values, (list, tuple)):
+        for i, v in enumerate(values):
+            if isinstance(v, (dict, list, tuple)):
+                check_ranges(v, f"{key}[{i}]")
+            else:
+                why = _number_problem(key, v)
+                _check(why is None, key, list(values), f"a list of numbers each {why}")
+    else:
+        why = _number_problem(key, values)
+        _check(why is None, key, values, why)
+
+
 # --------------------------------------------------------------------------- app settings
 
 
@@ -379,10 +421,13 @@ def check_keys(node: Any, path: str = "") -> None:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Check the app's own values (noise, report, jax, the extras) and that every key is a
-    schema's; raises ConfigError."""
+    """Check the app's own values (noise, report, jax, the extras), that every key is a
+    schema's and that every number fits what the programs hold (check_ranges); raises
+    ConfigError."""
     check_keys(cfg)
     kind = _kind(cfg)
+    check_ranges({k: _plain(cfg[k]) if OmegaConf.is_config(cfg[k]) else cfg[k]
+                  for k in cfg if k != "hydra"})
     NoiseConf(**_plain(cfg.noise))
     ReportConf(**_plain(cfg.report))
     JaxConf(**_plain(cfg.jax))
@@ -398,6 +443,20 @@ def validate(cfg: DictConfig) -> None:
                 _check(v >= lo, f"{node}.{name}", v, f">= {lo}")
             else:
                 _check(bool(v), f"{node}.{name}", v, "a non-empty label")
+    if kind != "drive":
+        e = cfg.experiment
+        _check(e.first_run + e.runs - 1 <= INT32_MAX, "experiment.first_run", e.first_run,
+               f"at most {INT32_MAX - e.runs + 1} with experiment.runs={e.runs} (run ids are int32)")
+
+
+def _check_counts(kind: str, ecfg) -> None:
+    """Counts the built config derives that a program holds in int32: a reaching run's
+    movement counter reaches n_targets * max_moves."""
+    if kind in ("reach", "reach_pose"):
+        total = ecfg.n_targets * ecfg.max_moves + ecfg.n_init
+        _check(total <= INT32_MAX, "experiment.max_moves", ecfg.max_moves,
+               f"at most {(INT32_MAX - ecfg.n_init) // ecfg.n_targets} with {ecfg.n_targets} "
+               f"targets (a run counts up to n_targets * max_moves movements in int32)")
 
 
 def _node_of(kind: str, fname: str) -> str:
@@ -443,9 +502,11 @@ def experiment_config(cfg: DictConfig):
     kind = _kind(cfg)
     cls = _experiment_class(kind)
     try:
-        return build_dataclass(cls, experiment_data(cfg))
+        ecfg = build_dataclass(cls, experiment_data(cfg))
     except (ValueError, TypeError) as e:
         raise _config_error(kind, e) from None
+    _check_counts(kind, ecfg)
+    return ecfg
 
 
 def to_reach_config(cfg: DictConfig):
@@ -944,14 +1005,39 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     return {"skipped": False, "path": path, "elapsed_s": elapsed, "table": table}
 
 
+def check_job_files(out_dir: str) -> None:
+    """Stop a job before it runs where one of the files it writes is something else (a
+    folder, a link): jlearn does not replace what it did not write."""
+    for name in (RESULTS_FILE, results.DRIVE_FILE, results.SUMMARY_FILE, CONFIG_FILE):
+        p = os.path.join(out_dir, name)
+        if os.path.lexists(p) and (os.path.islink(p) or not os.path.isfile(p)):
+            raise RuntimeError(f"{p} is not a file jlearn wrote (a folder or a link); move it "
+                               "away and rerun")
+
+
+def start_backend(platforms: Optional[str]) -> None:
+    """Start JAX's backend now, so that a platform that cannot start is named as the
+    setting it came from (ConfigError) before anything else runs."""
+    import jax
+
+    try:
+        jax.devices()
+    except RuntimeError as e:
+        env = os.environ.get("JAX_PLATFORMS")
+        where = f"JAX_PLATFORMS={env!r} (environment)" if env else f"jax.platforms={platforms!r}"
+        raise ConfigError(f"{where}: no backend starts: {e}") from None
+
+
 def run_job(cfg: DictConfig) -> Dict[str, Any]:
     """Validate, then run the experiment in its locked job folder."""
     kind = _kind(cfg)
     validate(cfg)
     setup_jax(JaxConf(**_plain(cfg.jax)), kind=kind)  # before anything starts a backend
+    start_backend(cfg.jax.platforms)
     out_dir = job_dir(cfg)
     try:
         with job_lock(out_dir, float(cfg.lock_timeout)):
+            check_job_files(out_dir)
             if kind == "reach_pose":
                 return run_reach_pose(cfg, out_dir)
             return run_reach(cfg, out_dir) if kind == "reach" else run_drive(cfg, out_dir)
@@ -1052,7 +1138,11 @@ class JLearnCallback(Callback):
                              f"run jlearn-report on {config.hydra.sweep.dir}") from None
         self._report(config, config.hydra.sweep.dir, dirs)
 
-    def on_run_end(self, config: DictConfig, **kwargs: Any) -> None:
+    def on_run_end(self, config: DictConfig, job_return: Any = None, **kwargs: Any) -> None:
+        from hydra.core.utils import JobStatus
+
+        if job_return is not None and job_return.status != JobStatus.COMPLETED:
+            return  # no report of a failed job: Hydra shows the job's own error next
         self._report(config, config.hydra.run.dir, [config.hydra.run.dir])
 
     @staticmethod

@@ -49,7 +49,7 @@ def packaged(name: str, pkg: str = os.path.dirname(os.path.abspath(__file__))) -
 CONFIG_DIR = packaged("configs")  # the config groups and config.yaml
 SWEEPS_DIR = packaged("sweeps")  # the named sweeps: `jlearn -cn NAME` from any folder
 RESULTS_FILE = results.RESULTS_FILE
-CONFIG_FILE = "config.yaml"
+CONFIG_FILE = results.CONFIG_FILE
 LOCK_FILE = ".jlearn.lock"
 DEFAULT_JOB = "default"  # folder of a job without overrides
 BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"
@@ -763,10 +763,19 @@ def finished(path: str, sig: Dict[str, Any], expect: Dict[str, Any], label: str)
         return False
     try:
         results.validate(path, sig, expect)
+        job_files_current(path, sig)
     except results.ResultsError as e:
         log(f"{label}: redoing the job: {e}")
         return False
     return True
+
+
+def job_files_current(path: str, sig: Dict[str, Any]) -> None:
+    """ResultsError where the job's other files do not go with its results file `path`:
+    its config.yaml missing or not holding the signature's config nodes."""
+    problems = results.check_config_file(os.path.dirname(path), sig)
+    if problems:
+        raise results.ResultsError("; ".join(problems))
 
 
 class LockTimeout(TimeoutError):
@@ -828,7 +837,7 @@ def reach_expect(cfg: DictConfig, rcfg) -> Dict[str, Any]:
     """Shapes and bounds of a reaching job's arrays, from its config."""
     return {"S": len(cfg.noise.levels), "R": int(cfg.experiment.runs),
             "T": int(rcfg.n_targets), "max_moves": int(rcfg.max_moves),
-            "tol": float(rcfg.tol)}
+            "tol": float(rcfg.tol), "sigmas": list(cfg.noise.levels)}
 
 
 def _asdict(obj) -> Any:
@@ -932,7 +941,9 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     label = cfg.method.name
     if cfg.resume and os.path.exists(path):
         try:
-            _keep_summary(out_dir, *pose_report.validate(path, sig, expect))
+            done = pose_report.validate(path, sig, expect)
+            job_files_current(path, sig)
+            _keep_summary(out_dir, *done)
             log(f"{label}: finished results in {path}, skipped")
             return {"skipped": True, "path": path}
         except results.ResultsError as err:

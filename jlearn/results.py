@@ -19,6 +19,7 @@ import numpy as np
 
 RESULTS_FILE = "results.npz"
 DRIVE_FILE = "drive_raw.npz"
+CONFIG_FILE = "config.yaml"  # the job's composed config, beside its results
 META = "__meta__"
 REACH_FIELDS = ("moves", "error", "true_error", "reached", "n_updates", "n_rfs", "targets",
                 "cluster", "n_overflow")
@@ -86,7 +87,8 @@ def load(path: str) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
 def reach_expect(meta: Mapping[str, Any]) -> Dict[str, Any]:
     """The shapes and bounds a reaching file must have, from its own metadata."""
     return {"S": len(meta["sigmas"]), "R": len(meta["run_ids"]), "T": int(meta["n_targets"]),
-            "max_moves": int(meta["max_moves"]), "tol": float(meta["tol"])}
+            "max_moves": int(meta["max_moves"]), "tol": float(meta["tol"]),
+            "sigmas": list(meta["sigmas"])}
 
 
 def check_reach(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> List[str]:
@@ -129,7 +131,99 @@ def check_reach(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> 
     c = arrays["cluster"]
     if c.size and c.min() < 0:
         bad.append("cluster has negative values")
+    bad += check_kinds(arrays, ints=("moves", "n_updates", "n_rfs", "cluster", "n_overflow"),
+                       bools=("reached",), floats=("targets",))
+    if not bad:
+        bad += check_protocol(arrays, int(expect["max_moves"]))
+        if "sigmas" in expect:
+            bad += check_noise_gap(arrays["error"], arrays["true_error"], expect["sigmas"], 2)
     return bad
+
+
+# --------------------------------------------------------------------------- field consistency
+#
+# Checks shared by the reaching and pose files (docs/reach-protocol.md): what each field's
+# type is, and what the protocol makes true of the fields together, so that a file whose
+# numbers were changed is not taken for a finished job.
+
+
+def check_kinds(arrays: Mapping[str, np.ndarray], ints: Tuple[str, ...] = (),
+                bools: Tuple[str, ...] = (), floats: Tuple[str, ...] = ()) -> List[str]:
+    """Fields of the wrong dtype kind (integer, bool, float), and floats that are not
+    finite."""
+    bad = []
+    for f in ints:
+        if arrays[f].dtype.kind not in "iu":
+            bad.append(f"{f} has dtype {arrays[f].dtype}, not an integer")
+    for f in bools:
+        if arrays[f].dtype != bool:
+            bad.append(f"{f} has dtype {arrays[f].dtype}, not bool")
+    for f in floats:
+        if arrays[f].dtype.kind != "f":
+            bad.append(f"{f} has dtype {arrays[f].dtype}, not float")
+        elif not np.all(np.isfinite(arrays[f])):
+            bad.append(f"{f} has non-finite values")
+    return bad
+
+
+def check_protocol(arrays: Mapping[str, np.ndarray], max_moves: int,
+                   same_over_noise: Tuple[str, ...] = ("targets",)) -> List[str]:
+    """What the reaching protocol makes true of a run's per-target fields (S, R, T, ...):
+    every target takes at least one movement, one not reached takes max_moves; n_updates
+    (the learner's updates so far) is 0 throughout or the initial set plus every movement
+    so far; the cluster of visit t is the same in every run; the fields drawn from the run
+    key alone (same_over_noise: targets, a noise-free oracle) are the same at every noise
+    level (common random numbers)."""
+    bad = []
+    moves, reached = arrays["moves"], arrays["reached"].astype(bool)
+    if moves.size and moves.min() < 1:
+        bad.append(f"moves has targets without a movement (min {moves.min()})")
+    short = ~reached & (moves != max_moves)
+    if np.any(short):
+        bad.append(f"{int(short.sum())} targets not reached ended before max_moves={max_moves}")
+    upd = arrays["n_updates"].astype(np.int64)
+    base = upd - np.cumsum(moves.astype(np.int64), axis=-1)
+    if np.any(upd != 0) and (np.any(base != base[..., :1]) or np.any(base < 0)):
+        bad.append("n_updates is not the initial set plus the movements so far")
+    c = arrays["cluster"]
+    if c.size and np.any(c != c[:1, :1]):
+        bad.append("cluster differs between runs (the visiting order is fixed)")
+    for f in same_over_noise:
+        a = arrays[f]
+        first = np.broadcast_to(a[:1], a.shape)
+        same = (np.allclose(a, first, rtol=1e-5, atol=1e-9) if a.dtype.kind == "f"
+                else np.array_equal(a, first))  # floats: up to the lanes' rounding
+        if a.shape[0] > 1 and not same:
+            bad.append(f"{f} differs between noise levels (drawn from the run key alone)")
+    return bad
+
+
+def check_noise_gap(error: np.ndarray, true_error: np.ndarray, sigmas, dim: int) -> List[str]:
+    """|error - true_error| is at most the noise vector's length (triangle inequality);
+    one beyond 10 sigma sqrt(dim) (a chance below 1e-20) did not come from the noise."""
+    s = np.asarray(sigmas, float).reshape((-1,) + (1,) * (error.ndim - 1))
+    gap = np.abs(error.astype(float) - true_error.astype(float))
+    k = int(np.sum(gap > 10 * s * np.sqrt(dim) + 1e-6))
+    return [f"error and true_error differ by more than the noise on {k} targets"] if k else []
+
+
+def check_config_file(out_dir: str, nodes: Mapping[str, Any]) -> List[str]:
+    """The job's config.yaml: present, readable, and holding `nodes` (the config nodes
+    that decide the job's numbers) as they are now."""
+    import yaml
+
+    path = os.path.join(out_dir, CONFIG_FILE)
+    if not os.path.isfile(path):
+        return [f"{path} is missing"]
+    try:
+        with open(path) as fh:
+            got = yaml.safe_load(fh)
+    except (OSError, yaml.YAMLError) as e:
+        return [f"{path} is unreadable ({type(e).__name__})"]
+    if not isinstance(got, dict):
+        return [f"{path} is not a config"]
+    differ = sorted(k for k, v in nodes.items() if k != "code" and got.get(k) != v)
+    return [f"{path} differs from the job's config in {differ}"] if differ else []
 
 
 def check_drive(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> List[str]:

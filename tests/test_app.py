@@ -361,14 +361,16 @@ def test_run_keys_do_not_depend_on_the_run_count():
 
 
 def fake_arrays(S, R, T, max_moves, tol, seed=0):
-    """Arrays with a reaching job's shapes and consistent values."""
+    """Arrays with a reaching job's shapes and consistent values (results.check_protocol:
+    a target not reached takes max_moves, targets the same at every noise level)."""
     rng = np.random.default_rng(seed)
-    moves = rng.integers(1, max_moves + 1, (S, R, T)).astype(np.int32)
     error = rng.uniform(0, 2 * tol, (S, R, T))
     reached = error <= tol
+    moves = np.where(reached, rng.integers(1, max_moves + 1, (S, R, T)), max_moves).astype(np.int32)
+    targets = np.broadcast_to(rng.normal(size=(1, R, T, 2)), (S, R, T, 2))
     return dict(moves=moves, error=error, true_error=error * 0.9, reached=reached,
                 n_updates=np.cumsum(moves, axis=-1).astype(np.int32),
-                n_rfs=np.full((S, R, T), 7, np.int32), targets=rng.normal(size=(S, R, T, 2)),
+                n_rfs=np.full((S, R, T), 7, np.int32), targets=targets,
                 cluster=np.broadcast_to(np.arange(T) % 2, (S, R, T)).astype(np.int32),
                 n_overflow=np.zeros((S, R), np.int32))
 

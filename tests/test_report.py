@@ -26,7 +26,7 @@ def _job(root, label, method, jacobian, rate, seed=0, max_moves=100, tag="", ove
     error = np.where(reached, 0.15 * rng.random(moves.shape), 0.2 + rng.random(moves.shape))
     arrays = {
         "moves": moves.astype(np.int32), "error": error,
-        "true_error": rng.random(moves.shape), "reached": reached,
+        "true_error": error * 0.99, "reached": reached,  # within the noise of error
         "n_updates": np.cumsum(moves, -1).astype(np.int32),
         "n_rfs": (10 + np.cumsum(moves, -1) // 20).astype(np.int32),
         "targets": np.zeros(moves.shape + (2,)),
@@ -437,8 +437,8 @@ def _pose_job(root, label, rate, singular=False, R_=4, T_=16):
     rng = np.random.default_rng(zlib.crc32(label.encode()))
     shape = (1, R_, T_)
     moves = np.minimum(rng.poisson(rate, shape) + 1, 30).astype(np.int32)
-    pos = rng.uniform(0, 0.004, shape)
-    ang = rng.uniform(0, 0.02, shape)
+    pos = rng.uniform(0, 0.003, shape)  # every target reached: fewer than 30 movements
+    ang = rng.uniform(0, 0.015, shape)
     a = {"moves": moves, "probes": moves // 2, "pos_error": pos, "ang_error": ang,
          "true_pos_error": pos * 0.9, "true_ang_error": ang * 0.9,
          "reached": (pos <= 0.003) & (ang <= 0.015), "n_updates": np.cumsum(moves, -1),

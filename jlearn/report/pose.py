@@ -95,6 +95,14 @@ def check(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> List[s
         if k:
             bad.append(f"reached disagrees with the errors within tol={expect['tol']} and "
                        f"tol_angle={expect['tol_angle']} on {k} targets")
+    bad += results.check_kinds(
+        arrays, ints=("moves", "probes", "n_updates", "n_rfs", "cluster", "oracle_iters",
+                      "n_overflow"), bools=("reached", "oracle_reached"),
+        floats=("q_final", "targets", "q_targets"))
+    if not bad:
+        bad += results.check_protocol(arrays, int(expect["max_moves"]), (
+            "targets", "q_targets", "oracle_iters", "oracle_reached", "oracle_pos_error",
+            "oracle_ang_error"))
     return bad
 
 

@@ -16,6 +16,14 @@ best time of each is kept. Parts:
     whole stream in one call, and in lax.scan a call per 100 samples; also
     the largest field difference from lax.scan's models and whether they
     have the same RFs.
+(p) per sample: the reach model (trained) learning the part r stream one
+    sample per call inside lax.scan, as a reaching movement does, on the
+    same core: `lwpr.update` (the looped runs' execution, 8 slots a round,
+    and learn_chunk 0), `fused.fit` called on one sample (the state converted
+    to the kernel's layout and back per call) and `fused.update` on a
+    `fused.KState` (this tree only); then a predict and a Jacobian per
+    sample, `lwpr.predict` / `lwpr.jacobian` against `fused.predict` /
+    `fused.jacobian` (the time column is per call here too).
 (b) --batches B1,B2,...: B copies of the trained cross model, each on its
     own stream, in one jitted vmap(fit) (for a GPU; not pinned).
 (f) the same batches through the fused kernel, vmap(lwpr.fused.fit) (Pallas
@@ -66,8 +74,8 @@ def parse():
                    help="the commit to compare against, a folder holding its jlearn/ package, "
                         "or none (this tree alone)")
     p.add_argument("--parts", default="a,r,c",
-                   help="comma list of a (single), r (reach), c (fused single), b (batches), "
-                        "f (fused batches)")
+                   help="comma list of a (single), r (reach), c (fused single), p (per "
+                        "sample), b (batches), f (fused batches)")
     p.add_argument("--batches", default="", help="comma list of B for part b")
     p.add_argument("--steps", type=int, default=1000, help="updates per model in parts b, f")
     p.add_argument("--fused", default="auto",
@@ -211,6 +219,50 @@ def worker(args, src, part):
                      T=args.steps, rfs=nrf, time=dt, bytes=nbytes(st),
                      hlo=compare(ref, runf(sb, X, Y)))
             del X, Y, sb, ref
+    elif part == "p":
+        cfg, _, st, nrf, Xs, Ys = reach_model()
+        T = int(Xs.shape[0])
+
+        def per_sample(name, step, s0, ref=None):
+            run = jax.jit(lambda s, X, Y: jax.lax.scan(step, s, (X, Y))[0])
+            dt = best(run, s0, Xs, Ys)
+            emit(task="reach model", part=f"p: {name}", B=1, T=T, rfs=nrf, time=dt,
+                 bytes=nbytes(st), hlo=ref(run(s0, Xs, Ys)) if ref else "")
+
+        for chunk in (8, 0):
+            ex = lwpr.Execution(learn_chunk=chunk, chunk_buckets=1) if has_ex else None
+            kw = {} if ex is None else {"execution": ex}
+            per_sample(f"lax.scan of lwpr.update, learn_chunk {chunk}",
+                       lambda s, xy, kw=kw: (lwpr.update(cfg, s, *xy, **kw)[0], None), st)
+        def per_query(name, fn, s):
+            """fn(s, x) per sample x of the stream, s fixed; its outputs summed."""
+            run = jax.jit(lambda s, X: jax.lax.scan(lambda acc, x: (acc + sum(
+                jnp.sum(v) for v in fn(s, x)), None), jnp.zeros((), Xs.dtype), X)[0])
+            emit(task="reach model", part=f"p: {name}", B=1, T=T, rfs=nrf,
+                 time=best(run, s, Xs), bytes=nbytes(st), hlo="")
+
+        ex = {"execution": lwpr.Execution(learn_chunk=8, chunk_buckets=1)} if has_ex else {}
+        for fn in ("predict", "jacobian"):
+            per_query(f"lax.scan of lwpr.{fn}", lambda s, x, fn=fn: getattr(lwpr, fn)(
+                cfg, s, x, **ex), st)
+        try:
+            from jlearn.lwpr import fused
+        except ImportError:
+            return
+        ref = jax.jit(lambda s, X, Y: jax.lax.scan(
+            lambda s, xy: (lwpr.update(cfg, s, *xy)[0], None), s, (X, Y))[0])(st, Xs, Ys)
+        per_sample("lax.scan of fused.fit on one sample",
+                   lambda s, xy: (fused.fit(cfg, s, xy[0][None], xy[1][None]), None), st,
+                   lambda got: compare(ref, got))
+        if not hasattr(fused, "KState"):
+            return
+        ks = fused.to_kstate(cfg, st)
+        per_sample("lax.scan of fused.update on a KState",
+                   lambda s, xy: (fused.update(cfg, s, *xy)[0], None), ks,
+                   lambda got: compare(ref, fused.from_kstate(cfg, got)))
+        for fn in ("predict", "jacobian"):
+            per_query(f"lax.scan of fused.{fn} on a KState",
+                      lambda s, x, fn=fn: getattr(fused, fn)(cfg, s, x), ks)
     elif part == "a":
         _, _, run, st, nrf, Xs, Ys = trained_cross()
         dt = best(run, st, Xs, Ys)
@@ -265,7 +317,7 @@ def run_worker(args, src, part):
     if args.interpret:
         cmd.append("--interpret")
     env = dict(os.environ)
-    if part in ("a", "r", "c") and args.cores == "1":
+    if part in ("a", "r", "c", "p") and args.cores == "1":
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
         env["JAX_PLATFORMS"] = env.get("JAX_PLATFORMS", "cpu")
         if shutil.which("taskset"):
@@ -293,6 +345,7 @@ def main():
                            capture_output=True, text=True).stdout.strip()
     new_label = f"this tree ({new_sha}{' + changes' if dirty else ''})"
     parts = [p for p in args.parts.split(",") if p]
+    load = os.getloadavg()[0]
     best = {}
     for _ in range(args.rounds):
         for label, src in trees + [(new_label, ROOT)]:
@@ -312,25 +365,27 @@ def main():
         "# LWPR update throughput (benchmarks/lwpr_throughput.py)",
         "",
         f"- command: `{cmd}`",
-        f"- machine: {cpu_model()}, {os.cpu_count()} cores; parts a, r, c pinned to one core "
+        f"- machine: {cpu_model()}, {os.cpu_count()} cores; parts a, r, c, p pinned to one core "
         f"({'taskset -c 0, one XLA thread' if args.cores == '1' else 'not pinned'}); "
         f"{'float64' if args.x64 else 'float32'}; best of {args.rounds} old/new alternations "
         f"x {args.repeat} calls",
         *([f"- device: {jax.devices()[0].device_kind}"] if plat != "cpu" else []),
         f"- jax {jax.__version__}, Python {platform.python_version()}, date "
-        f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"{datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; load "
+        f"average at start {load:.1f}, at the end {os.getloadavg()[0]:.1f}",
         "",
         "| task | part | code | models B | updates per model | RFs per output | time (s) "
-        "| aggregate updates/s | state bytes per model | compiled HLO instructions "
-        "(parts c, f: against lax.scan's models) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| us per update (per call, part p) | aggregate updates/s | state bytes per model "
+        "| compiled HLO instructions (parts c, f, p: against lax.scan's models) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for key in sorted(best, key=lambda k: (k[0], k[1], k[2], k[3])):
         r = best[key]
         ups = r["B"] * r["T"] / r["time"]
         hlo = f"{r['hlo']:,}" if isinstance(r["hlo"], int) else r["hlo"]
         lines.append(f"| {r['task']} | {r['part']} | {r['code']} | {r['B']} | {r['T']} | "
-                     f"{r['rfs']} | {r['time']:.3f} | {ups:,.0f} | {r['bytes']:,} | {hlo} |")
+                     f"{r['rfs']} | {r['time']:.3f} | {1e6 * r['time'] / r['T']:.2f} | "
+                     f"{ups:,.0f} | {r['bytes']:,} | {hlo} |")
     text = "\n".join(lines) + "\n"
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"lwpr_throughput_{plat}.md")

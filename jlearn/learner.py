@@ -23,12 +23,15 @@ Learners: `LWPRLearner` (jlearn.lwpr, unchanged) and `jlearn.mlp.MLPConfig`
 from __future__ import annotations
 
 import dataclasses
+import functools
+import sys
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from jlearn import lwpr, mlp
+from jlearn.lwpr import fused
 
 __all__ = ["Learner", "LWPRLearner", "register", "implementation", "init", "update", "predict",
            "jacobian", "readiness", "log_readiness", "size", "overflow", "fit"]
@@ -142,11 +145,17 @@ class LWPRLearner:
     """LWPR as a learner: ``config`` (the algorithm), ``cutoff`` (the
     prediction and Jacobian cutoff of lwpr.predict / lwpr.jacobian) and
     ``execution`` (None: the library's default; else passed as
-    ``execution=`` to lwpr.update, predict and jacobian)."""
+    ``execution=`` to lwpr.update, predict and jacobian). ``fused``: the
+    model kept as an `lwpr.fused.KState` and learned by the fused kernel one
+    sample at a time (`fused.update`; equal to lwpr.update up to rounding),
+    where the backend has it (`fused.unavailable`: else lwpr's XLA path, with
+    one line on stderr saying why). `init` decides; the other functions
+    follow the state they are given."""
 
     config: lwpr.LWPRConfig
     cutoff: float = 0.001
     execution: lwpr.Execution | None = None
+    fused: bool = False
 
     def __post_init__(self):
         if not isinstance(self.config, lwpr.LWPRConfig):
@@ -161,6 +170,8 @@ class LWPRLearner:
         if self.execution is not None and not isinstance(self.execution, lwpr.Execution):
             raise ValueError(f"LWPRLearner.execution={self.execution!r}: must be an "
                              "lwpr.Execution or None")
+        if not isinstance(self.fused, bool):
+            raise ValueError(f"LWPRLearner.fused={self.fused!r}: must be a bool")
 
     @property
     def n_in(self) -> int:
@@ -183,42 +194,69 @@ def _exe(cfg: LWPRLearner) -> dict:
     return {} if cfg.execution is None else {"execution": cfg.execution}
 
 
+@functools.lru_cache(maxsize=None)
+def _say(line: str) -> None:
+    """line on stderr, once per process."""
+    print(line, file=sys.stderr, flush=True)
+
+
 def _lwpr_init(cfg: LWPRLearner, key):
-    return lwpr.init(cfg.config)
+    state = lwpr.init(cfg.config)
+    if not cfg.fused:
+        return state
+    why = fused.unavailable(cfg.config)
+    if why is not None:
+        _say(f"jlearn: LWPRLearner(fused=True) learns through lwpr's XLA path: {why}")
+        return state
+    return fused.to_kstate(cfg.config, state)
+
+
+def _lwpr_state(cfg: LWPRLearner, state):
+    """state as an LWPRState (a KState's converted: for what the kernel has no call of)."""
+    return fused.from_kstate(cfg.config, state) if isinstance(state, fused.KState) else state
 
 
 def _lwpr_update(cfg: LWPRLearner, state, x, y):
+    if isinstance(state, fused.KState):
+        return fused.update(cfg.config, state, x, y)
     return lwpr.update(cfg.config, state, x, y, **_exe(cfg))
 
 
 def _lwpr_predict(cfg: LWPRLearner, state, x):
+    if isinstance(state, fused.KState):
+        return fused.predict(cfg.config, state, x, cfg.cutoff)
     return lwpr.predict(cfg.config, state, x, cfg.cutoff, **_exe(cfg))
 
 
 def _lwpr_jacobian(cfg: LWPRLearner, state, x):
+    if isinstance(state, fused.KState):
+        return fused.jacobian(cfg.config, state, x, cfg.cutoff)
     return lwpr.jacobian(cfg.config, state, x, cfg.cutoff, **_exe(cfg))
 
 
 def _lwpr_readiness(cfg: LWPRLearner, state, x):
     """min over outputs of the largest trustworthy RF activation at x (reach
     eq. 7); 0 where an output has no trustworthy RF."""
-    w = lwpr.activations(cfg.config, state, x, trusted_only=True)
+    w = lwpr.activations(cfg.config, _lwpr_state(cfg, state), x, trusted_only=True)
     return jnp.min(jnp.max(w, axis=-1))
 
 
 def _lwpr_log_readiness(cfg: LWPRLearner, state, x):
     """min over outputs of max over trustworthy RFs of log w, from the
     kernel's exponent (finite far from every RF for the gaussian kernel)."""
-    logw = lwpr.log_activations(cfg.config, state, x, trusted_only=True)
+    logw = lwpr.log_activations(cfg.config, _lwpr_state(cfg, state), x, trusted_only=True)
     return jnp.min(jnp.max(logw, axis=-1))
 
 
 def _lwpr_size(cfg: LWPRLearner, state):
+    if isinstance(state, fused.KState):
+        return jnp.sum(state.act).astype(jnp.int32)
     return jnp.sum(lwpr.num_rfs(state)).astype(jnp.int32)
 
 
 def _lwpr_overflow(cfg: LWPRLearner, state):
-    return jnp.sum(state.n_overflow).astype(jnp.int32)
+    n_overflow = state.counters[0]
+    return jnp.sum(n_overflow).astype(jnp.int32)
 
 
 register(LWPRLearner, Learner(_lwpr_init, _lwpr_update, _lwpr_predict, _lwpr_jacobian,

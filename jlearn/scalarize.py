@@ -7,7 +7,7 @@ fn is traced once on the arrays' shapes and dtypes and its jaxpr evaluated
 with the array axes unrolled: structural primitives (slice, reshape,
 broadcast, concatenate, transpose, ...) move elements, elementwise ones
 apply to each element's lanes, reductions over the small axes add elements
-in order. The result is, lane by lane, what fn computes, written as
+in order, scans run their body once per step. The result is, lane by lane, what fn computes, written as
 operations on lane vectors only: the form a GPU kernel that runs one model
 per thread executes (Pallas Triton has no slicing of register arrays).
 Constant elements are folded when traced; an element may also be a `Lazy`
@@ -259,9 +259,25 @@ def _structural(eqn, ins):
     return None
 
 
+def _scan(eqn, ins):
+    """lax.scan unrolled: the body evaluated once per step, the carry passed
+    on, the per-step outputs stacked (in step order, reversed for reverse)."""
+    p = eqn.params
+    closed, nc, nk, T = p["jaxpr"], p["num_consts"], p["num_carry"], p["length"]
+    consts, carry, xs = ins[:nc], list(ins[nc:nc + nk]), ins[nc + nk:]
+    ys = [None] * T
+    for t in (range(T - 1, -1, -1) if p["reverse"] else range(T)):
+        out = evaluate(closed.jaxpr, closed.consts, [*consts, *carry, *(x[t] for x in xs)])
+        carry, ys[t] = out[:nk], out[nk:]
+    stacked = [np.stack([y[j] for y in ys]) for j in range(len(eqn.outvars) - nk)]
+    return [*carry, *stacked]
+
+
 def _apply(eqn, ins):
     """The outputs (a list) of one equation on object-array operands."""
     name = eqn.primitive.name
+    if name == "scan":
+        return _scan(eqn, ins)
     if name in _CALLS:
         closed = eqn.params[_CALLS[name]]
         jaxpr = closed.jaxpr if hasattr(closed, "jaxpr") else closed

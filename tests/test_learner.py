@@ -355,3 +355,51 @@ def test_mlp_rejects_misshapen_samples():
         learner.update(cfg, s, jnp.zeros(N_IN), jnp.zeros(2))
     with pytest.raises(ValueError, match=r"mlp.predict: x has shape \(2, 2\)"):
         learner.predict(cfg, s, jnp.zeros((2, 2)))
+
+
+ON_CPU = pytest.mark.skipif(jax.default_backend() != "cpu", reason="the C++ kernel's fallback")
+
+
+def test_lwpr_fused_learner_equals_lwpr_learner():
+    """LWPRLearner(fused=True): its state a fused.KState, and every function
+    equal to the XLA path's on the same stream (float64, to rounding), the
+    log-readiness gradient included."""
+    base = _lwpr_cfg()
+    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff, fused=True)
+    if lwpr.fused.unavailable(cfg.config) is not None:
+        pytest.skip(lwpr.fused.unavailable(cfg.config))
+    X, Y = _data(40)
+    s, yp = _fit(base, learner.init(base, jax.random.PRNGKey(3)), X, Y)
+    k, yk = _fit(cfg, learner.init(cfg, jax.random.PRNGKey(3)), X, Y)
+    assert isinstance(k, lwpr.fused.KState)
+    _close(yk, yp)
+    _close(lwpr.fused.from_kstate(cfg.config, k), s)
+    x = X[4] + 0.03
+    for f in (_predict, _jacobian, _readiness, _log_readiness):
+        _close(f(cfg, k, x), f(base, s, x))
+    grad = jax.jit(jax.grad(lambda st, x, c: learner.log_readiness(c, st, x), argnums=1),
+                   static_argnums=2)
+    _close(grad(k, x, cfg), grad(s, x, base))
+    assert int(learner.size(cfg, k)) == int(learner.size(base, s)) > 0
+    assert int(learner.overflow(cfg, k)) == int(learner.overflow(base, s))
+
+
+@ON_CPU
+def test_lwpr_fused_without_a_compiler_runs_the_xla_path(monkeypatch, capsys, tmp_path):
+    """CXX naming no program, and no c++ on the PATH: init says why in one
+    line and the learner runs lwpr's XLA path (an LWPRState)."""
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv("PATH", str(tmp_path))
+    learner._say.cache_clear()
+    base = _lwpr_cfg()
+    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff, fused=True)
+    s = learner.init(cfg, jax.random.PRNGKey(0))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "XLA path" in err[0] and "no-such-compiler" in err[0], err
+    assert isinstance(s, lwpr.LWPRState)
+    X, Y = _data(40)
+    s, _ = _fit(cfg, s, X, Y)
+    want, _ = _fit(base, learner.init(base, jax.random.PRNGKey(0)), X, Y)
+    _close(s, want, rtol=0, atol=0)
+    monkeypatch.delenv("CXX")
+    assert "no C++ compiler" in lwpr.fused.unavailable(cfg.config)

@@ -232,3 +232,132 @@ def test_compiled_kernel_equals_fit_in_float32(kind, kw, max_rfs):
             assert rms(g, e) <= 8 * rms(w, e) + 1e-6 * rms(e), name
     for a, b in zip(got.counters, want.counters):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# --------------------------------------------------------------------------
+# One sample at a time: fused.KState, fused.update / predict / jacobian
+# --------------------------------------------------------------------------
+
+
+def _scan_update(cfg, kernel):
+    """jit(lax.scan of one update per sample): lwpr.update (kernel "xla") or
+    fused.update on a KState; returns (state, y_preds)."""
+    if kernel == "xla":
+        return jax.jit(lambda s, X, Y: jax.lax.scan(
+            lambda s, xy: lwpr.update(cfg, s, *xy), s, (X, Y)))
+    return jax.jit(lambda s, X, Y: jax.lax.scan(
+        lambda s, xy: fused.update(cfg, s, *xy, block=4, interpret=kernel == "interpret"),
+        s, (X, Y)))
+
+
+def test_kstate_round_trip_is_exact():
+    cfg = lwpr.LWPRConfig(max_rfs=16, **MAP3)
+    X, Y = map(jnp.asarray, _stream("map3", np.random.default_rng(2), 100))
+    st = fit_j(cfg, lwpr.init(cfg), X, Y)
+    ks = fused.to_kstate(cfg, st)
+    assert ks.fl.shape == (3, 16, fused.layout(cfg, "float64").row)
+    assert_same_state(fused.from_kstate(cfg, ks), st, tol=1e-300)
+
+
+@pytest.mark.parametrize("kind, kw, n, max_rfs, kernel", [
+    cpu("cross", CROSS, 300, 12, "cpu"),
+    cpu("cross", PRUNE, 300, 24, "cpu"),
+    cpu("map3", MAP3, 300, 16, "cpu"),
+    cpu("proj", PROJ, 800, 8, "cpu"),
+    ("map3", MAP3, 60, 8, "interpret"),
+    slow("cross", PRUNE, 300, 24, "interpret"),
+])
+def test_update_in_scan_equals_update(kind, kw, n, max_rfs, kernel):
+    """fused.update once per sample inside lax.scan, from an empty model and
+    on from the trained one: the state and every y_pred of lwpr.update's
+    (float64, to rounding), the state that of lwpr.fit."""
+    cfg = lwpr.LWPRConfig(max_rfs=max_rfs, **kw)
+    rng = np.random.default_rng(7)
+    ref, got = _scan_update(cfg, "xla"), _scan_update(cfg, kernel)
+    want, ks = lwpr.init(cfg), fused.to_kstate(cfg, lwpr.init(cfg))
+    for _ in range(2):
+        X, Y = map(jnp.asarray, _stream(kind, rng, n))
+        st = want
+        want, y_want = ref(want, X, Y)
+        ks, y_got = got(ks, X, Y)
+        assert isinstance(ks, fused.KState)
+        assert_same_state(fused.from_kstate(cfg, ks), want)
+        assert_same_state(fused.from_kstate(cfg, ks), fit_j(cfg, st, X, Y))
+        np.testing.assert_allclose(np.asarray(y_got), np.asarray(y_want), rtol=1e-10,
+                                   atol=1e-12)
+    assert float(jnp.max(jnp.abs(y_want))) > 0  # trustworthy RFs predicted
+    if kw is PRUNE and kernel == "cpu":
+        assert int(want.n_pruned[0]) > 0
+
+
+@pytest.mark.parametrize("kernel", [cpu("cpu"), slow("interpret")])
+def test_update_vmap_equals_separate_updates(kernel):
+    """Four models, each its own stream, one vmapped update per sample (one
+    kernel call for the batch) in lax.scan, and nested vmap: each model's own
+    updates."""
+    cfg, st0, X, Y, want = _batch()
+    ks0 = jax.vmap(lambda s: fused.to_kstate(cfg, s))(st0)
+
+    def run(ks, X, Y):  # X (4, T, n): a sample of every model per step
+        step = jax.vmap(lambda s, x, y: fused.update(cfg, s, x, y, block=4,
+                                                     interpret=kernel == "interpret"))
+        return jax.lax.scan(lambda s, xy: step(s, *xy), ks,
+                            (jnp.swapaxes(X, 0, 1), jnp.swapaxes(Y, 0, 1)))
+
+    ks, y_pred = jax.jit(run)(ks0, X, Y)
+    assert_same_state(jax.vmap(lambda k: fused.from_kstate(cfg, k))(ks), want)
+    ref = jax.vmap(lambda s, X, Y: _scan_update(cfg, "xla")(s, X, Y)[1])(st0, X, Y)
+    np.testing.assert_allclose(np.asarray(jnp.swapaxes(y_pred, 0, 1)), np.asarray(ref),
+                               rtol=1e-10, atol=1e-12)
+    split = lambda a: a.reshape((2, 2) + a.shape[1:])  # noqa: E731
+    nested = jax.jit(jax.vmap(jax.vmap(lambda s, x, y: fused.update(
+        cfg, s, x, y, block=4, interpret=kernel == "interpret")[0])))(
+        *jax.tree_util.tree_map(split, (ks0, X[:, 0], Y[:, 0])))
+    one = jax.vmap(lambda s, x, y: lwpr.update(cfg, s, x, y)[0])(st0, X[:, 0], Y[:, 0])
+    assert_same_state(jax.vmap(lambda k: fused.from_kstate(cfg, k))(
+        jax.tree_util.tree_map(lambda a: a.reshape((4,) + a.shape[2:]), nested)), one)
+
+
+@ON_CPU
+def test_update_skips_a_bad_sample():
+    cfg = _small()
+    X, Y = map(jnp.asarray, _stream("cross", np.random.default_rng(5), 40))
+    st = fit_j(cfg, lwpr.init(cfg), X, Y)
+    ks = fused.to_kstate(cfg, st)
+    for x, y in ((jnp.array([np.nan, 0.0]), Y[0]), (X[0], jnp.array([1e100]))):
+        ks2, y_pred = jax.jit(lambda s, x, y: fused.update(cfg, s, x, y))(ks, x, y)
+        assert float(y_pred[0]) == 0.0
+        got = fused.from_kstate(cfg, ks2)
+        assert int(got.n_skipped) == 1 and int(got.n_updates) == 40
+        assert_same_state(got._replace(n_skipped=st.n_skipped), st, tol=1e-300)
+
+
+def test_predict_and_jacobian_equal_lwpr():
+    cfg = lwpr.LWPRConfig(max_rfs=16, **MAP3)
+    X, Y = map(jnp.asarray, _stream("map3", np.random.default_rng(4), 300))
+    st = fit_j(cfg, lwpr.init(cfg), X, Y)
+    ks = fused.to_kstate(cfg, st)
+    xs = X[:5]
+    for fn in ("predict", "jacobian"):
+        got = jax.jit(jax.vmap(lambda x, fn=fn: getattr(fused, fn)(cfg, ks, x)))(xs)
+        want = jax.jit(jax.vmap(lambda x, fn=fn: getattr(lwpr, fn)(cfg, st, x)))(xs)
+        np.testing.assert_allclose(np.asarray(got[0]), np.asarray(want[0]), rtol=1e-12,
+                                   atol=1e-14)
+        # The confidence is the root of a difference that cancels to rounding
+        # (1e-17 here: 3e-9 after the root).
+        np.testing.assert_allclose(np.asarray(got[1]), np.asarray(want[1]), rtol=1e-10,
+                                   atol=1e-14 if fn == "jacobian" else 1e-7)
+
+
+def test_kstate_bad_arguments_named():
+    cfg = _small()
+    ks = fused.to_kstate(cfg, lwpr.init(cfg))
+    with pytest.raises(TypeError, match="fused.KState"):
+        fused.update(cfg, lwpr.init(cfg), jnp.zeros(2), jnp.zeros(1))
+    with pytest.raises(ValueError, match=r"x has shape \(3,\)"):
+        fused.update(cfg, ks, jnp.zeros(3), jnp.zeros(1))
+    other = lwpr.LWPRConfig(max_rfs=10, **dict(CROSS, w_gen=0.3))
+    with pytest.raises(ValueError, match="w_gen"):
+        fused.update(other, ks, jnp.zeros(2), jnp.zeros(1))
+    with pytest.raises(ValueError, match="block=3"):
+        fused.update(cfg, ks, jnp.zeros(2), jnp.zeros(1), block=3, interpret=True)

@@ -48,6 +48,26 @@ def test_evaluate_equals_vmap():
         np.testing.assert_allclose(_lanes(g, w.dtype), np.asarray(w), rtol=1e-14, atol=0)
 
 
+def _scanned(v, P):
+    """lax.scan over P's rows, forward with stacked outputs and reversed (as
+    rule.slope's recursion)."""
+    c, ys = jax.lax.scan(lambda c, p: (c * 0.5 + jnp.sum(p * v), c - p), 1.0, P)
+    g, _ = jax.lax.scan(lambda g, p: (g + p * (1.0 - jnp.sum(p * g)), None), v, P,
+                        reverse=True, unroll=2)
+    return c, ys, g
+
+
+def test_scan_is_unrolled():
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(L, 3))
+    P = rng.normal(size=(L, 4, 3))
+    want = jax.vmap(_scanned)(v, P)
+    specs = tuple(jax.ShapeDtypeStruct(a.shape[1:], a.dtype) for a in (v, P))
+    got = sc.call(_scanned, specs, _objects(v), _objects(P))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(_lanes(g, w.dtype), np.asarray(w), rtol=1e-14, atol=1e-15)
+
+
 def test_constants_fold_and_unused_lazies_stay_unloaded():
     loads = []
 

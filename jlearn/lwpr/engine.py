@@ -104,13 +104,20 @@ class LWPRState(NamedTuple):
                 self.n_updates)
 
 
-jax.tree_util.register_pytree_with_keys(
-    LWPRState,
-    lambda s: (tuple((jax.tree_util.GetAttrKey(k), getattr(s, k))
-                     for k in LWPRState._fields[:-1]), s.config),
-    lambda cfg, children: LWPRState(*children, config=cfg),
-    flatten_func=lambda s: (tuple(s[:-1]), s.config),
-)
+def register_state(cls):
+    """Register a NamedTuple state whose last field is ``config`` as a pytree
+    with the config as static metadata (not a leaf)."""
+    jax.tree_util.register_pytree_with_keys(
+        cls,
+        lambda s: (tuple((jax.tree_util.GetAttrKey(k), getattr(s, k))
+                         for k in cls._fields[:-1]), s.config),
+        lambda cfg, children: cls(*children, config=cfg),
+        flatten_func=lambda s: (tuple(s[:-1]), s.config),
+    )
+    return cls
+
+
+register_state(LWPRState)
 
 
 def init(cfg: LWPRConfig) -> LWPRState:

@@ -1,4 +1,5 @@
-"""A fused `fit`: the whole stream learned in one kernel, one lane per submodel.
+"""The fused kernels: a stream (`fit`) or one sample (`update`) learned in one
+kernel call, one lane per submodel.
 
 `lwpr.fit` runs the rule as XLA operations, tens per sample, each reading
 and writing the slots (under vmap on a GPU, the batch's). Here one kernel
@@ -26,6 +27,12 @@ memory sectors); `active` is (slots, lanes), so that pass 1 reads it
 coalesced. Components are loaded where the rule first reads them and
 stored only where it changed them.
 
+One sample at a time (as a reaching movement learns), `update` runs the same
+kernel on a `KState`: the model kept in the kernels' layout between calls
+(`to_kstate` / `from_kstate` convert once), so that a call converts nothing;
+on a CPU the C++ kernel updates it in place. `predict` and `jacobian` read a
+KState too.
+
 Results equal `lwpr.fit`'s up to rounding (the same operations; XLA, Triton
 and the C++ compiler may contract or order them differently). Runs one
 model; batch with ``jax.vmap`` (the batch becomes the kernel's lanes). The
@@ -36,6 +43,7 @@ check, slow).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -184,7 +192,7 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
     SB = (S, BM)
 
     def kernel(xn_ref, yn_ref, ok_ref, fl_in, act_in, int_in, fl_ref, act_ref, int_ref, cnt_ref,
-               list_ref):
+               pred_ref, list_ref):
         del fl_in, act_in, int_in  # the same buffers as fl_ref, act_ref, int_ref (aliased)
         lane = jnp.arange(BM, dtype=jnp.int32)
         lane2 = jax.lax.broadcasted_iota(jnp.int32, SB, 1)
@@ -221,7 +229,7 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
             return sc.elements((1,), lambda idx: v)
 
         def step(t, counts):
-            ovf, povf, pru = counts
+            ovf, povf, pru, _, _ = counts
             xn = sc.elements((n,), lambda idx: jnp.broadcast_to(xn_ref[idx[0], t, :], SB))
             yn = sc.elements((), lambda idx: jnp.broadcast_to(yn_ref[t, :], SB))
             ok = ok_ref[t, :] != 0
@@ -256,8 +264,10 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
                 store(list_ref.at[base + count, lane2], k, mask=part)
                 return i1, w1, i2, w2, free, count + part.astype(jnp.int32)
 
-            def listed(j, povf):
-                """Pass 2: step 3 in the j-th listed slot of each row's list."""
+            def listed(j, acc):
+                """Pass 2: step 3 in the j-th listed slot of each row's list;
+                projection overflows, num and den (step 3c) summed."""
+                povf, num, den = acc
                 part = j < count
                 # A row past its list points at a slot of its own residue (where no
                 # other row writes), so that no two rows' accesses share an address.
@@ -265,15 +275,18 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
                               srow)
                 c, D, active, dx, w = activation(k, part)
                 rf = slot_fields(lane2, k, part, (1,))._replace(c=c, D=D, active=one(active))
-                new, _, _, p_ovf = sc.call(*fns["learn"], rf, one(w), one(part), dx, xn, yn)
+                new, dn, dd, p_ovf = sc.call(*fns["learn"], rf, one(w), one(part), dx, xn, yn)
                 store_fields(new, lane2, k, part, old=rf)
-                return povf + sc.lanes(p_ovf[()], SB, np.int32)
+                return (povf + sc.lanes(p_ovf[()], SB, np.int32),
+                        num + jnp.where(part, sc.lanes(dn[()], SB, dt), 0.0),
+                        den + jnp.where(part, sc.lanes(dd[()], SB, dt), 0.0))
 
             zi = jnp.zeros(SB, jnp.int32)
             ninf = jnp.full(SB, -jnp.inf, dt)
             i1s, w1s, i2s, w2s, frees, count = jax.lax.fori_loop(
                 0, J, visit, (zi, ninf, zi, ninf, jnp.full(SB, K, jnp.int32), zi))
-            povfs = jax.lax.fori_loop(0, jnp.max(count), listed, zi)
+            zf = jnp.zeros(SB, dt)
+            povfs, nums, dens = jax.lax.fori_loop(0, jnp.max(count), listed, (zi, zf, zf))
             # The S rows' two most active merged, the smaller slot first among equals.
             w1 = jnp.max(w1s, axis=0)
             i1 = jnp.min(jnp.where(w1s == w1[None], i1s, K), axis=0)
@@ -301,13 +314,17 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
             victim = jnp.where(first, i1, i2)
             store_fields(new, lane, jnp.minimum(free, K - 1), add)
             store(act_ref.at[victim, lane], jnp.zeros((BM,), jnp.int32), mask=prune)
-            return ovf, povf, pru + prune.astype(jnp.int32)
+            return (ovf, povf, pru + prune.astype(jnp.int32), jnp.sum(nums, axis=0),
+                    jnp.sum(dens, axis=0))
 
         zi = jnp.zeros((BM,), jnp.int32)
-        ovf, povf, pru = jax.lax.fori_loop(0, T, step, (zi, zi, zi))
+        zf = jnp.zeros((BM,), dt)
+        ovf, povf, pru, num, den = jax.lax.fori_loop(0, T, step, (zi, zi, zi, zf, zf))
         cnt_ref[0, :] = ovf
         cnt_ref[1, :] = povf
         cnt_ref[2, :] = pru
+        pred_ref[0, :] = num  # step 3c's sums of the last sample
+        pred_ref[1, :] = den
 
     return kernel
 
@@ -355,17 +372,36 @@ def _pallas(cfg: LWPRConfig, lay: Layout, block: int, slots, interpret: bool, rf
     """The Pallas kernel on B models' slots rfs and their normalised streams
     xn (B, T, n), yn (B, T, O), ok (B, T). Returns (rfs, counts (3, B, O))."""
     B, T = xn.shape[:2]
-    O, n, K = cfg.n_out, cfg.n_in, cfg.max_rfs
+    O, K = cfg.n_out, cfg.max_rfs
     L = -(-(B * O) // block) * block
+    if slots is None:
+        slots = auto_slots(L)
+    KP = -(-K // slots) * slots
+    fl, act, ints = _to_lanes(lay, rfs, L, KP)
+    fl, act, ints, cnt, _ = _pallas_lanes(cfg, lay, block, slots, interpret, fl, act, ints,
+                                          *_stream_lanes(L, xn, yn, ok, O))
+    return _from_lanes(lay, fl, act, ints, B, O, K), cnt[:, :B * O].reshape(3, B, O)
+
+
+def _stream_lanes(L: int, xn, yn, ok, O: int):
+    """Streams xn (B, T, n), yn (B, T, O), ok (B, T) as the kernel's lanes:
+    (n, T, L), (T, L), (T, L) int32, lane b O + o, lanes past B O zero."""
+    B, T, n = xn.shape
     pad = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, L - B * O)])  # noqa: E731
     xl = jnp.broadcast_to(jnp.transpose(xn, (2, 1, 0))[..., None], (n, T, B, O))
     xl = pad(xl.reshape(n, T, B * O))
     yl = pad(jnp.transpose(yn, (1, 0, 2)).reshape(T, B * O))
     okl = pad(jnp.broadcast_to(ok.T[..., None], (T, B, O)).reshape(T, B * O).astype(jnp.int32))
-    if slots is None:
-        slots = auto_slots(L)
-    KP = -(-K // slots) * slots
-    fl, act, ints = _to_lanes(lay, rfs, L, KP)
+    return xl, yl, okl
+
+
+def _pallas_lanes(cfg: LWPRConfig, lay: Layout, block: int, slots: int, interpret: bool, fl,
+                  act, ints, xl, yl, okl):
+    """The Pallas kernel on lanes: slots fl (L, KP, row), act (KP, L), ints
+    (L, KP, 2) (L a multiple of block, KP of slots) and streams (`_stream_lanes`).
+    Returns (fl, act, ints, counts (3, L), num and den of the last sample (2, L))."""
+    n, T, L = xl.shape
+    KP = act.shape[0]
 
     def minor(*shape):  # lanes last
         return pl.BlockSpec(shape + (block,), lambda i: (0,) * len(shape) + (i,))
@@ -375,23 +411,24 @@ def _pallas(cfg: LWPRConfig, lay: Layout, block: int, slots, interpret: bool, rf
 
     params = None if interpret else plt.CompilerParams(num_warps=max(1, block * slots // 32),
                                                        num_stages=1)
-    fl, act, ints, cnt, _ = pl.pallas_call(
-        _kernel(cfg, np.dtype(xn.dtype).name, T, block, slots),
+    fl, act, ints, cnt, pred, _ = pl.pallas_call(
+        _kernel(cfg, np.dtype(fl.dtype).name, T, block, slots),
         out_shape=(jax.ShapeDtypeStruct(fl.shape, fl.dtype),
                    jax.ShapeDtypeStruct(act.shape, jnp.int32),
                    jax.ShapeDtypeStruct(ints.shape, jnp.int32),
                    jax.ShapeDtypeStruct((3, L), jnp.int32),
+                   jax.ShapeDtypeStruct((2, L), fl.dtype),
                    jax.ShapeDtypeStruct((KP, L), jnp.int32)),
         grid=(L // block,),
         in_specs=[minor(n, T), minor(T), minor(T), major(KP, lay.row), minor(KP),
                   major(KP, 2)],
-        out_specs=(major(KP, lay.row), minor(KP), major(KP, 2), minor(3), minor(KP)),
+        out_specs=(major(KP, lay.row), minor(KP), major(KP, 2), minor(3), minor(2), minor(KP)),
         input_output_aliases={3: 0, 4: 1, 5: 2},
         interpret=interpret,
         compiler_params=params,
         name="lwpr_fused_fit",
     )(xl, yl, okl, fl, act, ints)
-    return _from_lanes(lay, fl, act, ints, B, O, K), cnt[:, :B * O].reshape(3, B, O)
+    return fl, act, ints, cnt, pred
 
 
 def _fit_many(cfg: LWPRConfig, kernel: str, block: int, slots, rfs, counters, X, Y):
@@ -419,14 +456,10 @@ def _fit_many(cfg: LWPRConfig, kernel: str, block: int, slots, rfs, counters, X,
                  n_skipped + (jnp.int32(T) - n_ok), n_updates + n_ok)
 
 
-@functools.lru_cache(maxsize=None)
-def _batched(cfg: LWPRConfig, kernel: str, block: int, slots):
-    """`_fit_many` with a batching rule: a vmap folds its axis into the
-    models' (a batch of batches is one kernel call)."""
-
-    @jax.custom_batching.custom_vmap
-    def run(rfs, counters, X, Y):
-        return _fit_many(cfg, kernel, block, slots, rfs, counters, X, Y)
+def _one_call(fn):
+    """fn (arrays with a leading axis of models) with a batching rule: a vmap
+    folds its axis into the models' (a batch of batches is one kernel call)."""
+    run = jax.custom_batching.custom_vmap(fn)
 
     @run.def_vmap
     def _nested(axis_size, in_batched, *args):
@@ -437,6 +470,12 @@ def _batched(cfg: LWPRConfig, kernel: str, block: int, slots):
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return run
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(cfg: LWPRConfig, kernel: str, block: int, slots):
+    """`_fit_many` as one kernel call for any vmap of it (`_one_call`)."""
+    return _one_call(functools.partial(_fit_many, cfg, kernel, block, slots))
 
 
 def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int | None = None,
@@ -455,32 +494,226 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int 
     lwpr._check_cfg("fused.fit", cfg)
     lwpr._check_state("fused.fit", cfg, state)
     lwpr._check_stream("fused.fit", cfg, X, Y)
-    if max(cfg.n_in, cfg.n_proj) > rule.SMALL:
-        raise ValueError(
-            f"lwpr.fused.fit: n_in={cfg.n_in}, max_proj={cfg.n_proj}: the kernel unrolls the "
-            f"rule's small axes, up to {rule.SMALL}; use lwpr.fit")
-    if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1 or (
-            block & (block - 1)):
-        raise ValueError(f"lwpr.fused.fit: block={block!r} must be a power of two")
-    if slots is not None and (isinstance(slots, bool) or not isinstance(
-            slots, (int, np.integer)) or slots < 1 or (slots & (slots - 1))):
-        raise ValueError(f"lwpr.fused.fit: slots={slots!r} must be a power of two")
-    backend = jax.default_backend()
-    kernel = "interpret" if interpret else backend
-    if kernel not in ("cpu", "gpu", "interpret"):
-        raise ValueError(
-            f"lwpr.fused.fit compiles for a GPU (Pallas Triton) or a CPU (C++); the backend is "
-            f"{backend!r}: pass interpret=True to run the Pallas kernel interpreted (slow)")
-    if kernel == "gpu":
-        if block * (slots or 1) < 32:
-            raise ValueError(f"lwpr.fused.fit: block * slots = {block * (slots or 1)} must be "
-                             f">= 32 on a GPU (a warp of threads)")
-    if kernel == "cpu":
-        block, slots = 1, None  # the GPU kernel's; not part of the CPU kernel's cache key
+    kernel, block, slots = _kernel_choice("fit", cfg, block, slots, interpret)
     lead = lambda a: jnp.asarray(a)[None]  # noqa: E731
-    rfs, counters = _batched(cfg, kernel, int(block), None if slots is None else int(slots))(
+    rfs, counters = _batched(cfg, kernel, block, slots)(
         jax.tree_util.tree_map(lead, state.rfs), tuple(map(lead, state.counters)),
         lead(X), lead(Y))
     first = lambda a: a[0]  # noqa: E731
     return LWPRState(jax.tree_util.tree_map(first, rfs), *map(first, counters),
                      config=state.config)
+
+
+def _kernel_choice(fn: str, cfg: LWPRConfig, block, slots, interpret: bool):
+    """(kernel, block, slots) for a call of fused.<fn>, checked: kernel "cpu"
+    (C++), "gpu" (Pallas Triton) or "interpret"; a ValueError names what the
+    kernels cannot run."""
+    if max(cfg.n_in, cfg.n_proj) > rule.SMALL:
+        raise ValueError(
+            f"lwpr.fused.{fn}: n_in={cfg.n_in}, max_proj={cfg.n_proj}: the kernel unrolls the "
+            f"rule's small axes, up to {rule.SMALL}; use lwpr.{fn}")
+    if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1 or (
+            block & (block - 1)):
+        raise ValueError(f"lwpr.fused.{fn}: block={block!r} must be a power of two")
+    if slots is not None and (isinstance(slots, bool) or not isinstance(
+            slots, (int, np.integer)) or slots < 1 or (slots & (slots - 1))):
+        raise ValueError(f"lwpr.fused.{fn}: slots={slots!r} must be a power of two")
+    backend = jax.default_backend()
+    kernel = "interpret" if interpret else backend
+    if kernel not in ("cpu", "gpu", "interpret"):
+        raise ValueError(
+            f"lwpr.fused.{fn} compiles for a GPU (Pallas Triton) or a CPU (C++); the backend is "
+            f"{backend!r}: pass interpret=True to run the Pallas kernel interpreted (slow)")
+    if kernel == "gpu":
+        if block * (slots or 1) < 32:
+            raise ValueError(f"lwpr.fused.{fn}: block * slots = {block * (slots or 1)} must be "
+                             f">= 32 on a GPU (a warp of threads)")
+    if kernel == "cpu":
+        return kernel, 1, None  # the GPU kernel's; not part of the CPU kernel's cache key
+    return kernel, int(block), None if slots is None else int(slots)
+
+
+# --------------------------------------------------------------------------
+# One sample at a time: the state kept in the kernel's layout
+# --------------------------------------------------------------------------
+
+
+class KState(NamedTuple):
+    """One LWPR model in the kernels' own layout, kept so between per-sample
+    calls (`update`, `predict`, `jacobian`) so that no call converts it:
+    a slot's floats are a row (`Layout`), the int fields beside them, the
+    counters one array. `to_kstate` / `from_kstate` convert from and to an
+    `LWPRState` (what `lwpr.save` writes). ``config`` is static metadata, as
+    in LWPRState. Batch with ``jax.vmap`` (leading axes on every array)."""
+
+    fl: jax.Array  # (n_out, max_rfs, row) float: a slot's float components
+    act: jax.Array  # (n_out, max_rfs) int32: a slot holds an RF
+    ints: jax.Array  # (n_out, max_rfs, 2) int32: trustworthy, n_reg
+    counts: jax.Array  # (3 n_out + 2,) int32: n_overflow, n_proj_overflow, n_pruned, n_skipped, n_updates
+    config: LWPRConfig | None = None
+
+    @property
+    def counters(self) -> tuple:
+        """LWPRState's counters (n_overflow, n_proj_overflow, n_pruned,
+        n_skipped, n_updates)."""
+        O = self.act.shape[-2]
+        c = self.counts
+        return (c[..., :O], c[..., O:2 * O], c[..., 2 * O:3 * O], c[..., 3 * O], c[..., 3 * O + 1])
+
+
+engine.register_state(KState)
+
+
+def to_kstate(cfg: LWPRConfig, state: LWPRState) -> KState:
+    """state (made for cfg) in the kernels' layout (exact: the same numbers moved)."""
+    from jlearn import lwpr
+
+    lwpr._check_cfg("fused.to_kstate", cfg)
+    lwpr._check_state("fused.to_kstate", cfg, state)
+    O, K = state.rfs.active.shape[-2:]
+    dt = state.rfs.c.dtype
+    lay = layout(cfg, np.dtype(dt).name)
+    fl, act, ints = _to_lanes(lay, jax.tree_util.tree_map(lambda a: a[None], state.rfs), O, K)
+    counts = jnp.concatenate([jnp.ravel(jnp.asarray(c, jnp.int32)) for c in state.counters])
+    return KState(fl, act.T, ints, counts, config=state.config)
+
+
+def from_kstate(cfg: LWPRConfig, ks: KState) -> LWPRState:
+    """The LWPRState of ks (exact), e.g. for `lwpr.save` or the lwpr functions."""
+    _check_kstate("from_kstate", cfg, ks)
+    O, K = ks.act.shape
+    lay = layout(cfg, np.dtype(ks.fl.dtype).name)
+    rfs = _from_lanes(lay, ks.fl, ks.act.T, ks.ints, 1, O, K)
+    return LWPRState(jax.tree_util.tree_map(lambda a: a[0], rfs), *ks.counters,
+                     config=ks.config)
+
+
+def _check_kstate(fn: str, cfg: LWPRConfig, ks) -> None:
+    if not isinstance(ks, KState):
+        raise TypeError(f"lwpr.fused.{fn}: state must be a fused.KState (fused.to_kstate), got "
+                        f"{type(ks).__name__}")
+    if ks.config is not None and ks.config != cfg:
+        diff = ", ".join(f"{f}={getattr(ks.config, f)!r} (cfg: {getattr(cfg, f)!r})"
+                         for f in ks.config.differences(cfg))
+        raise ValueError(f"lwpr.fused.{fn}: state was made for another LWPRConfig: {diff}")
+    O, K = cfg.n_out, cfg.max_rfs
+    want = {"fl": (O, K, layout(cfg, np.dtype(ks.fl.dtype).name).row), "act": (O, K),
+            "ints": (O, K, 2), "counts": (3 * O + 2,)}
+    for name, shape in want.items():
+        got = tuple(np.shape(getattr(ks, name)))
+        if got != shape:
+            raise ValueError(f"lwpr.fused.{fn}: state.{name} has shape {got}, expected {shape} "
+                             f"for n_out={O}, max_rfs={K}")
+
+
+def _update_many(cfg: LWPRConfig, kernel: str, block: int, slots, fl, act, ints, counts, x, y):
+    """`update` of B models (leading axis of every argument) in one Pallas call."""
+    B, O, K, row = fl.shape
+    norm_in, norm_out = engine._consts(cfg)
+    ok = jax.vmap(engine.sample_ok)(x / norm_in, y / norm_out)  # (B,)
+    xn = jnp.where(ok[:, None], x, 0.0) / norm_in
+    yn = jnp.where(ok[:, None], y, 0.0) / norm_out
+    L = -(-(B * O) // block) * block
+    if slots is None:
+        slots = auto_slots(L)
+    KP = -(-K // slots) * slots
+    pad = ((0, L - B * O), (0, KP - K))
+    fl_l = jnp.pad(fl.reshape(B * O, K, row), pad + ((0, 0),))
+    act_l = jnp.pad(act.reshape(B * O, K), pad).T
+    ints_l = jnp.pad(ints.reshape(B * O, K, 2), pad + ((0, 0),))
+    fl_l, act_l, ints_l, cnt, pred = _pallas_lanes(
+        cfg, layout(cfg, np.dtype(fl.dtype).name), block, slots, kernel == "interpret", fl_l,
+        act_l, ints_l, *_stream_lanes(L, xn[:, None], yn[:, None], ok[:, None], O))
+    cnt = cnt[:, :B * O].reshape(3, B, O)
+    num, den = pred[:, :B * O].reshape(2, B, O)
+    y_pred = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0) * norm_out
+    oki = ok.astype(jnp.int32)
+    counts = counts + jnp.concatenate([cnt[0], cnt[1], cnt[2], (1 - oki)[:, None], oki[:, None]],
+                                      axis=1)
+    return (fl_l[:B * O, :K].reshape(fl.shape), act_l.T[:B * O, :K].reshape(act.shape),
+            ints_l[:B * O, :K].reshape(ints.shape), counts,
+            jnp.where(ok[:, None], y_pred, 0.0))
+
+
+@functools.lru_cache(maxsize=None)
+def _update_call(cfg: LWPRConfig, kernel: str, block: int, slots):
+    return _one_call(functools.partial(_update_many, cfg, kernel, block, slots))
+
+
+def update(cfg: LWPRConfig, state: KState, x, y, *, block: int = 32, slots: int | None = None,
+           interpret: bool = False):
+    """`lwpr.update` (one sample x (n_in,), y (n_out,)) on a KState; returns
+    (state, y_pred), equal to lwpr.update's up to rounding (every RF in the
+    same slot). Pass 1 visits every slot, the rule learns in the
+    participating ones only; on a CPU the C++ kernel updates the state in
+    place where XLA can alias it (inside jit and lax.scan), on a GPU the
+    Pallas kernel, block and slots as in `fit`. Under vmap one call for the
+    batch."""
+    from jlearn import lwpr
+
+    lwpr._check_cfg("fused.update", cfg)
+    _check_kstate("update", cfg, state)
+    lwpr._check_shape("fused.update", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
+    lwpr._check_shape("fused.update", "y", y, (cfg.n_out,), f"one output of n_out={cfg.n_out}")
+    kernel, block, slots = _kernel_choice("update", cfg, block, slots, interpret)
+    dt = state.fl.dtype
+    x, y = jnp.asarray(x, dt), jnp.asarray(y, dt)
+    if kernel == "cpu":
+        from jlearn.lwpr import fused_cpu
+
+        # Without a leading axis, which XLA would copy the state to add and remove.
+        fl, act, ints, counts, y_pred = fused_cpu.update(cfg, *state[:4], x, y)
+        return KState(fl, act, ints, counts, config=state.config), y_pred
+    lead = lambda a: a[None]  # noqa: E731
+    fl, act, ints, counts, y_pred = _update_call(cfg, kernel, block, slots)(
+        *map(lead, state[:4]), lead(x), lead(y))
+    return KState(fl[0], act[0], ints[0], counts[0], config=state.config), y_pred[0]
+
+
+def _query(kind: str, cfg: LWPRConfig, state: KState, x, cutoff):
+    from jlearn import lwpr
+
+    lwpr._check_cfg(f"fused.{kind}", cfg)
+    _check_kstate(kind, cfg, state)
+    lwpr._check_shape(f"fused.{kind}", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
+    lwpr._check_cutoff(f"fused.{kind}", cutoff)
+    if jax.default_backend() == "cpu" and max(cfg.n_in, cfg.n_proj) <= rule.SMALL:
+        from jlearn.lwpr import fused_cpu
+
+        return fused_cpu.query(kind, cfg, *state[:3], jnp.asarray(x, state.fl.dtype), cutoff)
+    # Elsewhere XLA's, on the fields sliced from the rows.
+    return getattr(lwpr, kind)(cfg, from_kstate(cfg, state), x, cutoff)
+
+
+def predict(cfg: LWPRConfig, state: KState, x, cutoff=0.001):
+    """`lwpr.predict` on a KState: (y, conf) (n_out,) each, equal up to
+    rounding. On a CPU the C++ kernel (the slots' terms summed in slot
+    order); elsewhere lwpr.predict on the fields read from the rows."""
+    return _query("predict", cfg, state, x, cutoff)
+
+
+def jacobian(cfg: LWPRConfig, state: KState, x, cutoff=0.001):
+    """`lwpr.jacobian` on a KState: (y (n_out,), dy/dx (n_out, n_in)), as
+    `predict` computes it."""
+    return _query("jacobian", cfg, state, x, cutoff)
+
+
+def unavailable(cfg: LWPRConfig) -> str | None:
+    """Why this backend cannot run the fused kernels for cfg (one line), or
+    None where it can: a CPU needs a C++ compiler (`jlearn.cgen.compiler`), a
+    GPU runs Pallas, other backends have no kernel here."""
+    if max(cfg.n_in, cfg.n_proj) > rule.SMALL:
+        return (f"n_in={cfg.n_in}, max_proj={cfg.n_proj}: the kernels unroll the rule's small "
+                f"axes, up to {rule.SMALL}")
+    backend = jax.default_backend()
+    if backend == "cpu":
+        from jlearn import cgen
+
+        try:
+            cgen.compiler()
+        except RuntimeError as e:
+            return str(e)
+        return None
+    if backend == "gpu":
+        return None
+    return f"the backend {backend!r} has no fused kernel (a CPU with a C++ compiler, or a GPU)"

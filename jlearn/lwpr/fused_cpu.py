@@ -33,77 +33,155 @@ from jlearn.lwpr import fused, rule
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.rule import RFState
 
-_TARGETS: dict[str, str] = {}  # library path -> registered FFI target name
+_TARGETS: dict[tuple, str] = {}  # (library path, handler) -> registered FFI target name
 _LIBS: list = []  # the loaded libraries, kept loaded
 
 _DRIVER = r"""
 namespace {
 constexpr int K = @K@, N = @N@, O = @O@, ROW = @ROW@;
 typedef @REAL@ real;
+const real NORM_IN[N] = {@NORM_IN@};
+const real NORM_OUT[O] = {@NORM_OUT@};
+const real BIG = @BIG@;  // engine.sample_ok's bound on a normalised entry
 
 @FUNCTIONS@
+
+// One normalised sample learned by one lane: pass 1 (step 2: activations,
+// the two most active, the first of equal maxima as argmax, the first free
+// slot, the participating slots), pass 2 (step 3: learn in the participating
+// slots, summing num and den, step 3c), step 4 (an RF in the first free slot,
+// or a prune), as engine._update_sub does. Counters are incremented.
+void update_lane(const real* x, real y, real* fl, int32_t* act, int32_t* ints, int32_t* ovf,
+                 int32_t* povf, int32_t* pru, real* num, real* den) {
+  real w[K];
+  real dx[K * N];
+  int list[K];
+  int i1 = 0, i2 = 0, slot = K, count = 0;
+  real w1 = -std::numeric_limits<real>::infinity(), w2 = w1;
+  for (int k = 0; k < K; ++k) {
+    const real* row = fl + k * ROW;
+    if (act[k]) {
+      activation_on(row, x, dx + k * N, w + k);
+    } else {
+      activation_off(row, x, dx + k * N, w + k);
+    }
+    const real wk = w[k];
+    if (wk > w1) {
+      i2 = i1; w2 = w1; i1 = k; w1 = wk;
+    } else if (wk > w2) {
+      i2 = k; w2 = wk;
+    }
+    if (!act[k] && slot == K) slot = k;
+    bool part;
+    participates(act[k] != 0, wk, &part);
+    if (part) list[count++] = k;
+  }
+  real sn = 0, sd = 0;
+  for (int j = 0; j < count; ++j) {
+    const int k = list[j];
+    int32_t p = 0;
+    real a, b;
+    learn(fl + k * ROW, ints + 2 * k, act + k, w[k], dx + k * N, x, y, &p, &a, &b);
+    *povf += p;
+    sn += a;
+    sd += b;
+  }
+  *num = sn;
+  *den = sd;
+  w2 = jl_max(w2, real(0));
+  bool need, prune;
+  decide(w1, w2, &need, &prune);
+  if (need) {
+    if (slot < K) {
+      new_rf(fl + i1 * ROW, ints + 2 * i1, act + i1, w1, x, y, fl + slot * ROW,
+             ints + 2 * slot, act + slot);
+    } else {
+      ++*ovf;
+    }
+  } else if (prune) {
+    bool first;
+    prune_first(fl + i1 * ROW, fl + i2 * ROW, &first);
+    act[first ? i1 : i2] = 0;
+    ++*pru;
+  }
+}
 
 // One lane's stream: X (T, N) and Y (stride O) normalised, ok per sample.
 void fit_lane(int64_t T, const real* xn, const real* yn, const int32_t* ok, real* fl,
               int32_t* act, int32_t* ints, int32_t* cnt) {
-  real w[K];
-  real dx[K * N];
-  int list[K];
-  int32_t ovf = 0, povf = 0, pru = 0;
+  cnt[0] = cnt[1] = cnt[2] = 0;
+  real num, den;
   for (int64_t t = 0; t < T; ++t) {
     if (!ok[t]) continue;  // a skipped sample changes nothing
-    const real* x = xn + t * N;
-    const real y = yn[t * O];
-    // Pass 1 (step 2): activations, the two most active (the first of equal
-    // maxima, as argmax), the first free slot, the participating slots.
-    int i1 = 0, i2 = 0, slot = K, count = 0;
-    real w1 = -std::numeric_limits<real>::infinity(), w2 = w1;
+    update_lane(xn + t * N, yn[t * O], fl, act, ints, cnt, cnt + 1, cnt + 2, &num, &den);
+  }
+}
+
+// One raw sample x (N), y (O) of one model (its O lanes): normalised, checked
+// (engine.sample_ok: a skipped sample changes nothing but n_skipped), learned.
+// counts: overflows (O), projection overflows (O), prunes (O), skipped, updates.
+void update_model(const real* x, const real* y, real* fl, int32_t* act, int32_t* ints,
+                  int32_t* counts, real* ypred) {
+  real xn[N], yn[O];
+  bool ok = true;
+  for (int i = 0; i < N; ++i) {
+    xn[i] = x[i] / NORM_IN[i];
+    ok = ok && std::isfinite(xn[i]) && std::abs(xn[i]) <= BIG;
+  }
+  for (int o = 0; o < O; ++o) {
+    yn[o] = y[o] / NORM_OUT[o];
+    ok = ok && std::isfinite(yn[o]) && std::abs(yn[o]) <= BIG;
+  }
+  if (!ok) {
+    ++counts[3 * O];
+    for (int o = 0; o < O; ++o) ypred[o] = 0;
+    return;
+  }
+  ++counts[3 * O + 1];
+  for (int o = 0; o < O; ++o) {
+    real num, den;
+    update_lane(xn, yn[o], fl + o * K * ROW, act + o * K, ints + o * K * 2, counts + o,
+                counts + O + o, counts + 2 * O + o, &num, &den);
+    ypred[o] = (den > 0 ? num / den : real(0)) * NORM_OUT[o];
+  }
+}
+// Prediction (kind 0: y, conf) or Jacobian (kind 1: y, dy/dx) of one model at
+// a raw x, as engine.predict / engine.jacobian: per output, the terms of the
+// slots that predict (rule.predicts) summed in slot order, the result from the
+// sums, in output units. out: (O, 2) or (O, 1 + N).
+template <int KIND>
+void query_model(const real* x, real cutoff, const real* fl, const int32_t* act,
+                 const int32_t* ints, real* out) {
+  constexpr int NT = KIND == 0 ? PREDICT_TERMS : JACOBIAN_TERMS;
+  real xn[N];
+  for (int i = 0; i < N; ++i) xn[i] = x[i] / NORM_IN[i];
+  for (int o = 0; o < O; ++o) {
+    real sum[NT] = {}, t[NT], dx[N], w;
     for (int k = 0; k < K; ++k) {
-      const real* row = fl + k * ROW;
-      if (act[k]) {
-        activation_on(row, x, dx + k * N, w + k);
+      const int l = o * K + k;
+      if (!act[l]) continue;  // no RF: w = 0, not > cutoff (>= 0)
+      activation_on(fl + l * ROW, xn, dx, &w);
+      bool pred;
+      predicts(act + l, ints + 2 * l, w, cutoff, &pred);
+      if (!pred) continue;
+      if (KIND == 0) {
+        predict_terms(fl + l * ROW, ints + 2 * l, act + l, xn, dx, w, t);
       } else {
-        activation_off(row, x, dx + k * N, w + k);
+        jacobian_terms(fl + l * ROW, ints + 2 * l, act + l, xn, dx, w, t);
       }
-      const real wk = w[k];
-      if (wk > w1) {
-        i2 = i1; w2 = w1; i1 = k; w1 = wk;
-      } else if (wk > w2) {
-        i2 = k; w2 = wk;
-      }
-      if (!act[k] && slot == K) slot = k;
-      bool part;
-      participates(act[k] != 0, wk, &part);
-      if (part) list[count++] = k;
+      for (int j = 0; j < NT; ++j) sum[j] += t[j];
     }
-    // Pass 2 (step 3): learn in the participating slots.
-    for (int j = 0; j < count; ++j) {
-      const int k = list[j];
-      int32_t p = 0;
-      learn(fl + k * ROW, ints + 2 * k, act + k, w[k], dx + k * N, x, y, &p);
-      povf += p;
-    }
-    // Step 4: an RF in the first free slot, or a prune.
-    w2 = jl_max(w2, real(0));
-    bool need, prune;
-    decide(w1, w2, &need, &prune);
-    if (need) {
-      if (slot < K) {
-        new_rf(fl + i1 * ROW, ints + 2 * i1, act + i1, w1, x, y, fl + slot * ROW,
-               ints + 2 * slot, act + slot);
-      } else {
-        ++ovf;
-      }
-    } else if (prune) {
-      bool first;
-      prune_first(fl + i1 * ROW, fl + i2 * ROW, &first);
-      act[first ? i1 : i2] = 0;
-      ++pru;
+    real r[1 + N];
+    if (KIND == 0) {
+      predict_from_sums(sum, r);
+      out[2 * o] = r[0] * NORM_OUT[o];
+      out[2 * o + 1] = r[1] < real(1e20) ? r[1] * NORM_OUT[o] : r[1];
+    } else {
+      jacobian_from_sums(sum, r);
+      out[(1 + N) * o] = r[0] * NORM_OUT[o];
+      for (int i = 0; i < N; ++i) out[(1 + N) * o + 1 + i] = r[1 + i] * NORM_OUT[o] / NORM_IN[i];
     }
   }
-  cnt[0] = ovf;
-  cnt[1] = povf;
-  cnt[2] = pru;
 }
 }  // namespace
 
@@ -113,6 +191,11 @@ void fit_lane(int64_t T, const real* xn, const real* yn, const int32_t* ok, real
 #include <thread>
 #include "xla/ffi/api/ffi.h"
 namespace ffi = xla::ffi;
+
+// An output's initial contents: its input's, unless XLA gave both one buffer.
+static void copy_in(void* out, const void* in, size_t bytes) {
+  if (out != in) std::memcpy(out, in, bytes);
+}
 
 // xn (B, T, N), yn (B, T, O), ok (B, T); slots per lane l = b O + o: floats
 // (L, K, ROW), active (L, K), ints (L, K, 2); counters (L, 3). Lanes are
@@ -130,9 +213,9 @@ static ffi::Error fit_impl(ffi::ThreadPool pool, ffi::Buffer<ffi::@FFI@> xn,
     return ffi::Error::InvalidArgument("jlearn lwpr fused fit: unexpected shapes");
   }
   const int64_t B = d[0], T = d[1], L = B * O;
-  std::memcpy(fl_out->typed_data(), fl.typed_data(), fl.size_bytes());
-  std::memcpy(act_out->typed_data(), act.typed_data(), act.size_bytes());
-  std::memcpy(ints_out->typed_data(), ints.typed_data(), ints.size_bytes());
+  copy_in(fl_out->typed_data(), fl.typed_data(), fl.size_bytes());
+  copy_in(act_out->typed_data(), act.typed_data(), act.size_bytes());
+  copy_in(ints_out->typed_data(), ints.typed_data(), ints.size_bytes());
   const real* X = xn.typed_data();
   const real* Y = yn.typed_data();
   const int32_t* OK = ok.typed_data();
@@ -179,6 +262,73 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(
         .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>()
         .Ret<ffi::Buffer<ffi::@FFI@>>().Ret<ffi::Buffer<ffi::S32>>()
         .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<ffi::S32>>());
+
+// One sample per model: x (B, N), y (B, O) raw; a model's slots: floats
+// (O, K, ROW), active (O, K), ints (O, K, 2), counts (3 O + 2); y_pred (B, O).
+// The slots are updated in place where XLA aliases them to the outputs.
+static ffi::Error update_impl(ffi::Buffer<ffi::@FFI@> x, ffi::Buffer<ffi::@FFI@> y,
+                              ffi::Buffer<ffi::@FFI@> fl, ffi::Buffer<ffi::S32> act,
+                              ffi::Buffer<ffi::S32> ints, ffi::Buffer<ffi::S32> counts,
+                              ffi::ResultBuffer<ffi::@FFI@> fl_out,
+                              ffi::ResultBuffer<ffi::S32> act_out,
+                              ffi::ResultBuffer<ffi::S32> ints_out,
+                              ffi::ResultBuffer<ffi::S32> counts_out,
+                              ffi::ResultBuffer<ffi::@FFI@> ypred) {
+  const int64_t B = x.element_count() / N;
+  if (fl.element_count() != B * O * K * ROW || counts.element_count() != B * (3 * O + 2)) {
+    return ffi::Error::InvalidArgument("jlearn lwpr fused update: unexpected shapes");
+  }
+  copy_in(fl_out->typed_data(), fl.typed_data(), fl.size_bytes());
+  copy_in(act_out->typed_data(), act.typed_data(), act.size_bytes());
+  copy_in(ints_out->typed_data(), ints.typed_data(), ints.size_bytes());
+  copy_in(counts_out->typed_data(), counts.typed_data(), counts.size_bytes());
+  for (int64_t b = 0; b < B; ++b) {
+    update_model(x.typed_data() + b * N, y.typed_data() + b * O,
+                 fl_out->typed_data() + b * O * K * ROW, act_out->typed_data() + b * O * K,
+                 ints_out->typed_data() + b * O * K * 2,
+                 counts_out->typed_data() + b * (3 * O + 2), ypred->typed_data() + b * O);
+  }
+  return ffi::Error::Success();
+}
+
+// x (B, N), cutoff (B); a model's slots as in update; out (B, O, 2) (y, conf)
+// or (B, O, 1 + N) (y, dy/dx).
+template <int KIND>
+static ffi::Error query_impl(ffi::Buffer<ffi::@FFI@> x, ffi::Buffer<ffi::@FFI@> cutoff,
+                             ffi::Buffer<ffi::@FFI@> fl, ffi::Buffer<ffi::S32> act,
+                             ffi::Buffer<ffi::S32> ints, ffi::ResultBuffer<ffi::@FFI@> out) {
+  const int64_t B = x.element_count() / N;
+  constexpr int W = KIND == 0 ? 2 : 1 + N;
+  if (fl.element_count() != B * O * K * ROW || out->element_count() != B * O * W) {
+    return ffi::Error::InvalidArgument("jlearn lwpr fused query: unexpected shapes");
+  }
+  for (int64_t b = 0; b < B; ++b) {
+    query_model<KIND>(x.typed_data() + b * N, cutoff.typed_data()[b],
+                      fl.typed_data() + b * O * K * ROW, act.typed_data() + b * O * K,
+                      ints.typed_data() + b * O * K * 2, out->typed_data() + b * O * W);
+  }
+  return ffi::Error::Success();
+}
+
+#define JLEARN_QUERY(NAME, KIND)                                                      \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                      \
+      NAME, query_impl<KIND>,                                                         \
+      ffi::Ffi::Bind()                                                                \
+          .Arg<ffi::Buffer<ffi::@FFI@>>().Arg<ffi::Buffer<ffi::@FFI@>>()              \
+          .Arg<ffi::Buffer<ffi::@FFI@>>().Arg<ffi::Buffer<ffi::S32>>()                \
+          .Arg<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<ffi::@FFI@>>());
+JLEARN_QUERY(jlearn_lwpr_predict, 0)
+JLEARN_QUERY(jlearn_lwpr_jacobian, 1)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(
+    jlearn_lwpr_update, update_impl,
+    ffi::Ffi::Bind()
+        .Arg<ffi::Buffer<ffi::@FFI@>>().Arg<ffi::Buffer<ffi::@FFI@>>()
+        .Arg<ffi::Buffer<ffi::@FFI@>>().Arg<ffi::Buffer<ffi::S32>>()
+        .Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<ffi::S32>>()
+        .Ret<ffi::Buffer<ffi::@FFI@>>().Ret<ffi::Buffer<ffi::S32>>()
+        .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<ffi::S32>>()
+        .Ret<ffi::Buffer<ffi::@FFI@>>());
 """
 
 
@@ -242,13 +392,15 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
     # Step 3 in one participating slot, in place.
     p = cgen.Program()
     rf = _fields(p, lay, dt, "row", "ints", "act", (1,))
-    new, _, _, p_ovf = sc.call(
+    new, num, den, p_ovf = sc.call(
         *fns["learn"], rf, p.loads((1,), lambda _: "w", dt), sc.constants(np.array([True])),
         p.loads((1, n), lambda idx: f"dx[{idx[1]}]", dt), xs(p), p.loads((), lambda _: "y", dt))
     _store_fields(p, lay, new, "row", "ints", "act", (1,), old=rf)
     p.store("povf[0]", p_ovf[()], np.int32)
+    p.store("num[0]", num[()], dt)
+    p.store("den[0]", den[()], dt)
     out.append(_function("learn(real* row, int32_t* ints, int32_t* act, real w, const real* dx, "
-                         "const real* x, real y, int32_t* povf)", p))
+                         "const real* x, real y, int32_t* povf, real* num, real* den)", p))
 
     # Step 4: whether to add or prune, the new RF, which of the two goes.
     p = cgen.Program()
@@ -268,6 +420,53 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
                          "const int32_t* near_act, real w1, const real* x, real y, real* row, "
                          "int32_t* ints, int32_t* act)", p))
 
+    # Prediction and Jacobian (doc, "Prediction", "Jacobian dy/dx"): whether a
+    # slot predicts, the terms of one that does, and the result from their sums.
+    p = cgen.Program()
+    (pred,) = sc.call(lambda a, t, w, cut: (rule.predicts(cfg, blank._replace(
+        active=a, trustworthy=t), w, cut),), (spec_b, spec_b, spec_f, spec_f),
+        *(p.loads((), lambda _, v=v: v, d) for v, d in (("(act[0] != 0)", bool),
+                                                        ("(ints[0] != 0)", bool),
+                                                        ("w", dt), ("cutoff", dt))))
+    p.store("pred[0]", pred[()], bool)
+    out.append(_function("predicts(const int32_t* act, const int32_t* ints, real w, "
+                         "real cutoff, bool* pred)", p))
+    rf1 = fns["learn"][1][0]
+    f0 = jax.ShapeDtypeStruct((), dt)
+    f1 = jax.ShapeDtypeStruct((1,), dt)
+    vec = jax.ShapeDtypeStruct((n,), dt)
+    yes = np.array([True])
+    for kind, terms, from_sums, specs in (
+            ("predict", rule.predict_terms, rule.predict_from_sums, (f0,) * 4),
+            ("jacobian", rule.jacobian_terms, rule.jacobian_from_sums, (f0, f0, vec, vec))):
+        def slot(rf, xn, dx, w, terms=terms, kind=kind):
+            if kind == "predict":
+                return terms(cfg, rf, xn, w, yes)
+            return terms(cfg, rf, xn, dx, w, yes)
+
+        p = cgen.Program()
+        ts = sc.call(slot, (rf1, vec, jax.ShapeDtypeStruct((1, n), dt), f1),
+                     _fields(p, lay, dt, "row", "ints", "act", (1,)), xs(p),
+                     p.loads((1, n), lambda idx: f"dx[{idx[1]}]", dt),
+                     p.loads((1,), lambda _: "w", dt))
+        flat = [e for t in ts for e in t.reshape(-1)]  # the slot's terms, one after another
+        for j, e in enumerate(flat):
+            p.store(f"t[{j}]", e, dt)
+        out.append(f"constexpr int {kind.upper()}_TERMS = {len(flat)};\n" + _function(
+            f"{kind}_terms(const real* row, const int32_t* ints, const int32_t* act, "
+            "const real* x, const real* dx, real w, real* t)", p))
+        p = cgen.Program()
+        sums, j = [], 0
+        for spec in specs:
+            size = int(np.prod(spec.shape, dtype=np.int64))
+            sums.append(p.loads(spec.shape, lambda idx, j=j, spec=spec: "t[%d]" % (
+                j + (int(np.ravel_multi_index(idx, spec.shape)) if spec.shape else 0)), dt))
+            j += size
+        res = [e for r in sc.call(from_sums, specs, *sums) for e in np.reshape(r, -1)]
+        for i, e in enumerate(res):
+            p.store(f"y[{i}]", e, dt)
+        out.append(_function(f"{kind}_from_sums(const real* t, real* y)", p))
+
     p = cgen.Program()
     D1 = p.loads(lay.shape["D"], lambda idx: f"row1[{lay.index('D', idx)}]", dt)
     D2 = p.loads(lay.shape["D"], lambda idx: f"row2[{lay.index('D', idx)}]", dt)
@@ -281,7 +480,11 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
 def source(cfg: LWPRConfig, dt_name: str) -> str:
     """The kernel's C++ source for cfg in float dtype dt_name."""
     lay = fused.layout(cfg, dt_name)
+    lit = lambda v: cgen.literal(v, dt_name)  # noqa: E731
     subs = {"K": cfg.max_rfs, "N": cfg.n_in, "O": cfg.n_out, "ROW": lay.row,
+            "NORM_IN": ", ".join(map(lit, cfg.norm_in_vector())),
+            "NORM_OUT": ", ".join(map(lit, cfg.norm_out_vector())),
+            "BIG": lit(float(np.finfo(dt_name).max) ** 0.25),
             "REAL": cgen.ctype(dt_name), "FFI": {"float32": "F32", "float64": "F64"}[dt_name],
             "FUNCTIONS": _functions(cfg, dt_name)}
     text = _DRIVER
@@ -291,17 +494,18 @@ def source(cfg: LWPRConfig, dt_name: str) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def target(cfg: LWPRConfig, dt_name: str) -> str:
-    """The FFI target name of cfg's kernel (built or found, loaded, registered)."""
+def target(cfg: LWPRConfig, dt_name: str, handler: str = "fit") -> str:
+    """The FFI target name of handler ("fit" or "update") of cfg's kernel
+    (built or found, loaded, registered)."""
     path = cgen.build(source(cfg, dt_name))
-    if path not in _TARGETS:
+    if (path, handler) not in _TARGETS:
         lib = ctypes.cdll.LoadLibrary(path)
-        name = "jlearn_lwpr_fit_" + os.path.basename(path).split(".")[0]
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(lib.jlearn_lwpr_fit),
+        name = f"jlearn_lwpr_{handler}_" + os.path.basename(path).split(".")[0]
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, f"jlearn_lwpr_{handler}")),
                                     platform="cpu")
         _LIBS.append(lib)
-        _TARGETS[path] = name
-    return _TARGETS[path]
+        _TARGETS[path, handler] = name
+    return _TARGETS[path, handler]
 
 
 def run(cfg: LWPRConfig, lay, rfs: RFState, xn, yn, ok):
@@ -320,3 +524,33 @@ def run(cfg: LWPRConfig, lay, rfs: RFState, xn, yn, ok):
         xn, yn, ok.astype(jnp.int32), fl, act, ints)
     rfs = fused._from_lanes(lay, fl, act.T, ints, B, O, K)
     return rfs, cnt.T.reshape(3, B, O)
+
+
+def update(cfg: LWPRConfig, fl, act, ints, counts, x, y):
+    """One raw sample x (n_in,), y (n_out,) learned by a model's slots in the
+    kernel's layout (`fused.KState`'s arrays), in place where XLA can alias
+    them. Returns (fl, act, ints, counts, y_pred (n_out,)). Under vmap (any
+    leading axes, every argument broadcast to them) one call for the batch,
+    its models one after another."""
+    dt_name = np.dtype(fl.dtype).name
+    out = tuple(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in (fl, act, ints, counts)) + (
+        jax.ShapeDtypeStruct(y.shape, fl.dtype),)
+    return jax.ffi.ffi_call(target(cfg, dt_name, "update"), out,
+                            input_output_aliases={2: 0, 3: 1, 4: 2, 5: 3},
+                            vmap_method="broadcast_all")(
+        x, y, fl, act, ints, counts)
+
+
+def query(kind: str, cfg: LWPRConfig, fl, act, ints, x, cutoff):
+    """kind "predict": (y, conf) (n_out,) each; "jacobian": (y (n_out,), dy/dx
+    (n_out, n_in)), of a model's slots in the kernel's layout at a raw x
+    (n_in,). Under vmap one call for the batch."""
+    dt = fl.dtype
+    n, O = cfg.n_in, cfg.n_out
+    width = 2 if kind == "predict" else 1 + n
+    out = jax.ffi.ffi_call(target(cfg, np.dtype(dt).name, kind),
+                           jax.ShapeDtypeStruct((O, width), dt), vmap_method="broadcast_all")(
+        x, jnp.asarray(cutoff, dt), fl, act, ints)
+    if kind == "predict":
+        return out[..., 0], out[..., 1]
+    return out[..., 0], out[..., 1:]

@@ -593,22 +593,33 @@ def _local(cfg, rf, xn, w, mask):
     return s, neff, emask, yloc
 
 
-def predict(cfg, rf, xn, w, mask):
-    """Prediction y and confidence conf (normalised units) of one submodel
-    from the RFs in mask (doc, "Prediction"); 0 and 1e20 if mask is empty."""
+def predict_terms(cfg, rf, xn, w, mask):
+    """Each RF's terms of the prediction (doc, "Prediction"): w, w yhat_k,
+    w sigma2_k and w yhat_k^2, 0 outside mask; `predict_from_sums` takes
+    their sums over the RFs."""
     s, neff, emask, yloc = _local(cfg, rf, xn, w, mask)
-    sw = jnp.sum(jnp.where(mask, w, 0.0))
-    swy = jnp.sum(jnp.where(mask, w * yloc, 0.0))
-    any_ = sw > 0
-    sw_safe = jnp.where(any_, sw, 1.0)
-    y = jnp.where(any_, swy / sw_safe, 0.0)
     idx = jnp.maximum(neff - 1, 0)
     lev = _rsum(jnp.where(emask, s * s / rf.SSs2, 0.0))
     sig2 = _pick(rf.sum_e_cv2, idx) / (_pick(rf.sum_w, idx) - rf.SSp) * (1.0 + w * lev)
-    var = (jnp.sum(jnp.where(mask, w * sig2, 0.0))
-           + jnp.sum(jnp.where(mask, w * yloc * yloc, 0.0)) - swy * y)
+    return (jnp.where(mask, w, 0.0), jnp.where(mask, w * yloc, 0.0),
+            jnp.where(mask, w * sig2, 0.0), jnp.where(mask, w * yloc * yloc, 0.0))
+
+
+def predict_from_sums(sw, swy, swsig, swyy):
+    """Prediction y and confidence conf from the sums of `predict_terms`; 0
+    and 1e20 where no RF predicts."""
+    any_ = sw > 0
+    sw_safe = jnp.where(any_, sw, 1.0)
+    y = jnp.where(any_, swy / sw_safe, 0.0)
+    var = swsig + swyy - swy * y
     conf = jnp.where(any_, jnp.sqrt(jnp.abs(var)) / sw_safe, 1e20)
     return y, conf
+
+
+def predict(cfg, rf, xn, w, mask):
+    """Prediction y and confidence conf (normalised units) of one submodel
+    from the RFs in mask (doc, "Prediction"); 0 and 1e20 if mask is empty."""
+    return predict_from_sums(*(jnp.sum(t) for t in predict_terms(cfg, rf, xn, w, mask)))
 
 
 def slope(cfg, rf, emask):
@@ -628,20 +639,33 @@ def slope(cfg, rf, emask):
     return g
 
 
-def jacobian(cfg, rf, xn, dx, w, mask):
-    """Prediction y and dy/dxn (normalised units) of one submodel from the
-    RFs in mask (doc, "Jacobian dy/dx"); 0 where mask is empty."""
+def jacobian_terms(cfg, rf, xn, dx, w, mask):
+    """Each RF's terms of the Jacobian (doc, "Jacobian dy/dx"): w, w yhat_k,
+    yhat_k dw_k/dx + w_k slope_k and dw_k/dx (the last two (K, N)), 0
+    outside mask; `jacobian_from_sums` takes their sums over the RFs."""
     s, neff, emask, yloc = _local(cfg, rf, xn, w, mask)
     wm = jnp.where(mask, w, 0.0)
-    sw = jnp.sum(wm)
-    any_ = sw > 0
-    sw_safe = jnp.where(any_, sw, 1.0)
-    y = jnp.where(any_, jnp.sum(jnp.where(mask, w * yloc, 0.0)) / sw_safe, 0.0)
     dwdq, _ = kernel_derivs(cfg, w)
     Ddx = rf.D * dx if cfg.diag_only else _matvec(rf.D, dx)
     dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
     slope_k = slope(cfg, rf, emask)
-    num = jnp.sum(jnp.where(mask, yloc, 0.0)[:, None] * dwdx
-                  + wm[:, None] * jnp.where(mask[:, None], slope_k, 0.0), axis=0)
-    dy = jnp.where(any_, (num - y * jnp.sum(dwdx, axis=0)) / sw_safe, 0.0)
+    num = (jnp.where(mask, yloc, 0.0)[:, None] * dwdx
+           + wm[:, None] * jnp.where(mask[:, None], slope_k, 0.0))
+    return wm, jnp.where(mask, w * yloc, 0.0), num, dwdx
+
+
+def jacobian_from_sums(sw, swy, num, dwdx):
+    """Prediction y and dy/dxn from the sums of `jacobian_terms`; 0 where no
+    RF predicts."""
+    any_ = sw > 0
+    sw_safe = jnp.where(any_, sw, 1.0)
+    y = jnp.where(any_, swy / sw_safe, 0.0)
+    dy = jnp.where(any_, (num - y * dwdx) / sw_safe, 0.0)
     return y, dy
+
+
+def jacobian(cfg, rf, xn, dx, w, mask):
+    """Prediction y and dy/dxn (normalised units) of one submodel from the
+    RFs in mask (doc, "Jacobian dy/dx"); 0 where mask is empty."""
+    return jacobian_from_sums(*(jnp.sum(t, axis=0) for t in jacobian_terms(
+        cfg, rf, xn, dx, w, mask)))

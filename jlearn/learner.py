@@ -145,17 +145,17 @@ class LWPRLearner:
     """LWPR as a learner: ``config`` (the algorithm), ``cutoff`` (the
     prediction and Jacobian cutoff of lwpr.predict / lwpr.jacobian) and
     ``execution`` (None: the library's default; else passed as
-    ``execution=`` to lwpr.update, predict and jacobian). ``fused``: the
-    model kept as an `lwpr.fused.KState` and learned by the fused kernel one
-    sample at a time (`fused.update`; equal to lwpr.update up to rounding),
-    where the backend has it (`fused.unavailable`: else lwpr's XLA path, with
-    one line on stderr saying why). `init` decides; the other functions
-    follow the state they are given."""
+    ``execution=`` to lwpr.update, predict and jacobian). With
+    ``execution.fused`` the model is kept as an `lwpr.fused.KState` and
+    learned by the fused kernel one sample at a time (`fused.update`; equal
+    to lwpr.update up to rounding), where the backend has it
+    (`fused.unavailable`: else lwpr's XLA path, with one line on stderr
+    saying why). `init` decides; the other functions follow the state they
+    are given."""
 
     config: lwpr.LWPRConfig
     cutoff: float = 0.001
     execution: lwpr.Execution | None = None
-    fused: bool = False
 
     def __post_init__(self):
         if not isinstance(self.config, lwpr.LWPRConfig):
@@ -170,8 +170,6 @@ class LWPRLearner:
         if self.execution is not None and not isinstance(self.execution, lwpr.Execution):
             raise ValueError(f"LWPRLearner.execution={self.execution!r}: must be an "
                              "lwpr.Execution or None")
-        if not isinstance(self.fused, bool):
-            raise ValueError(f"LWPRLearner.fused={self.fused!r}: must be a bool")
 
     @property
     def n_in(self) -> int:
@@ -202,11 +200,12 @@ def _say(line: str) -> None:
 
 def _lwpr_init(cfg: LWPRLearner, key):
     state = lwpr.init(cfg.config)
-    if not cfg.fused:
+    if cfg.execution is None or not cfg.execution.fused:
         return state
     why = fused.unavailable(cfg.config)
     if why is not None:
-        _say(f"jlearn: LWPRLearner(fused=True) learns through lwpr's XLA path: {why}")
+        _say(f"jlearn: an LWPR learner with Execution(fused=True) learns through lwpr's XLA "
+             f"path: {why}")
         return state
     return fused.to_kstate(cfg.config, state)
 

@@ -361,11 +361,12 @@ ON_CPU = pytest.mark.skipif(jax.default_backend() != "cpu", reason="the C++ kern
 
 
 def test_lwpr_fused_learner_equals_lwpr_learner():
-    """LWPRLearner(fused=True): its state a fused.KState, and every function
-    equal to the XLA path's on the same stream (float64, to rounding), the
-    log-readiness gradient included."""
+    """LWPRLearner with Execution(fused=True): its state a fused.KState, and
+    every function equal to the XLA path's on the same stream (float64, to
+    rounding), the log-readiness gradient included."""
     base = _lwpr_cfg()
-    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff, fused=True)
+    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff,
+                              execution=lwpr.Execution(fused=True))
     if lwpr.fused.unavailable(cfg.config) is not None:
         pytest.skip(lwpr.fused.unavailable(cfg.config))
     X, Y = _data(40)
@@ -392,7 +393,8 @@ def test_lwpr_fused_without_a_compiler_runs_the_xla_path(monkeypatch, capsys, tm
     monkeypatch.setenv("PATH", str(tmp_path))
     learner._say.cache_clear()
     base = _lwpr_cfg()
-    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff, fused=True)
+    cfg = learner.LWPRLearner(base.config, cutoff=base.cutoff,
+                              execution=lwpr.Execution(fused=True))
     s = learner.init(cfg, jax.random.PRNGKey(0))
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "XLA path" in err[0] and "no-such-compiler" in err[0], err

@@ -771,6 +771,7 @@ def test_traced_cutoff_passes():
     (dict(learn_chunk=-1), "learn_chunk"), (dict(learn_chunk=2.5), "learn_chunk"),
     (dict(proj_buckets=0), "proj_buckets"), (dict(chunk_buckets=0), "chunk_buckets"),
     (dict(batch_pool="shared"), "batch_pool"), (dict(proj_buckets=True), "proj_buckets"),
+    (dict(fused=1), "fused"),
 ])
 def test_bad_execution_raises(kw, field):
     with pytest.raises(ValueError, match=f"Execution.{field}"):

@@ -49,12 +49,18 @@ class Execution:
     model its own rounds, sized for the batch's busiest model; "auto" takes
     "joined" on the CPU and "separate" on other backends (on an H200 the
     joined pool measured 2.3x slower at B = 32768).
+
+    ``fused``: for `jlearn.learner.LWPRLearner`, whose model is then kept as
+    an `lwpr.fused.KState` and learned one sample per call by the fused
+    kernel (`fused.update`, equal up to rounding) where the backend has one;
+    the lwpr functions on an LWPRState do not read it.
     """
 
     learn_chunk: int = 16
     chunk_buckets: int = 2
     proj_buckets: int = 4
     batch_pool: str = "auto"
+    fused: bool = False
 
     def __post_init__(self):
         def bad(field, value, why):
@@ -67,6 +73,8 @@ class Execution:
             object.__setattr__(self, f, int(v))
         if self.batch_pool not in BATCH_POOLS:
             bad("batch_pool", self.batch_pool, f"must be one of {BATCH_POOLS}")
+        if not isinstance(self.fused, bool):
+            bad("fused", self.fused, "must be a bool")
 
 
 def execution(ex) -> Execution:

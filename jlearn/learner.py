@@ -128,6 +128,13 @@ def fit(cfg, state, X, Y):
     """`update` over a stream X (T, n_in), Y (T, n_out) in order (lax.scan);
     returns (state, Y_pred (T, n_out)), each row predicted before its sample."""
     impl = implementation(cfg)
+    for name, a, n in (("X", X, cfg.n_in), ("Y", Y, cfg.n_out)):
+        if jnp.ndim(a) != 2 or jnp.shape(a)[1] != n:
+            raise ValueError(f"learner.fit: {name} has shape {jnp.shape(a)}, expected (T, {n}) "
+                             f"(one row per sample, n_{'in' if name == 'X' else 'out'}={n})")
+    if jnp.shape(X)[0] != jnp.shape(Y)[0]:
+        raise ValueError(f"learner.fit: X has {jnp.shape(X)[0]} rows and Y {jnp.shape(Y)[0]}; "
+                         "one row each per sample")
 
     def step(s, xy):
         return impl.update(cfg, s, xy[0], xy[1])
@@ -262,5 +269,5 @@ register(LWPRLearner, Learner(_lwpr_init, _lwpr_update, _lwpr_predict, _lwpr_jac
                               _lwpr_readiness, _lwpr_log_readiness, _lwpr_size, _lwpr_overflow))
 
 register(mlp.MLPConfig, Learner(mlp.init, mlp.update, mlp.predict, mlp.jacobian, mlp.readiness,
-                                mlp.log_readiness, lambda cfg, state: mlp.size(state),
-                                lambda cfg, state: mlp.overflow(state)))
+                                mlp.log_readiness, lambda cfg, state: mlp.size(state, cfg),
+                                lambda cfg, state: mlp.overflow(state, cfg)))

@@ -136,7 +136,10 @@ class MLPConfig:
 
 
 class MLPState(NamedTuple):
-    """One online MLP: ensemble weights, optimizer state, replay window."""
+    """One online MLP: ensemble weights, optimizer state, replay window. ``config`` is the
+    MLPConfig the state was made for, carried as static pytree metadata (not a leaf), so
+    that a call with another config is rejected before tracing, as LWPR's state is; None
+    (a state assembled by hand) leaves only the shape check."""
 
     params: Any  # tuple of (W (E, a, b), c (E, b)) per layer
     opt_state: Any  # the optax state of params
@@ -145,6 +148,45 @@ class MLPState(NamedTuple):
     count: jax.Array  # () int32: samples learned (the ring's write position mod window)
     n_skipped: jax.Array  # () int32: non-finite samples ignored
     key: jax.Array  # (2,) uint32: the run's key for minibatch draws
+    config: MLPConfig | None = None
+
+
+jax.tree_util.register_pytree_with_keys(
+    MLPState,
+    lambda s: (tuple((jax.tree_util.GetAttrKey(k), getattr(s, k))
+                     for k in MLPState._fields[:-1]), s.config),
+    lambda cfg, children: MLPState(*children, config=cfg),
+    flatten_func=lambda s: (tuple(s[:-1]), s.config),
+)
+
+
+def _check_state(fn: str, cfg: MLPConfig, state) -> None:
+    """state is an MLPState made for cfg: its config (where it carries one) equals cfg and
+    its weights and window have the shapes cfg gives them."""
+    if not isinstance(cfg, MLPConfig):
+        raise TypeError(f"mlp.{fn}: cfg must be an MLPConfig, got {type(cfg).__name__}")
+    if not isinstance(state, MLPState):
+        raise TypeError(f"mlp.{fn}: state must be an MLPState, got {type(state).__name__}")
+    if state.config is not None and state.config != cfg:
+        diff = ", ".join(f"{f.name}={getattr(state.config, f.name)!r} (cfg: "
+                         f"{getattr(cfg, f.name)!r})" for f in dataclasses.fields(cfg)
+                         if getattr(state.config, f.name) != getattr(cfg, f.name))
+        raise ValueError(f"mlp.{fn}: state was made for another MLPConfig: {diff}")
+    sizes = (cfg.n_in,) + cfg.hidden + (cfg.n_out,)
+    want = {"X": (cfg.window, cfg.n_in), "Y": (cfg.window, cfg.n_out)}
+    got = {"X": np.shape(state.X), "Y": np.shape(state.Y)}
+    layers = state.params if isinstance(state.params, (tuple, list)) else ()
+    if len(layers) != len(sizes) - 1:
+        raise ValueError(f"mlp.{fn}: state has {len(layers)} layers, expected "
+                         f"{len(sizes) - 1} for hidden={cfg.hidden}")
+    for i, ((W, c), a, b) in enumerate(zip(layers, sizes[:-1], sizes[1:])):
+        want[f"params[{i}].W"], got[f"params[{i}].W"] = (cfg.ensemble, a, b), np.shape(W)
+        want[f"params[{i}].c"], got[f"params[{i}].c"] = (cfg.ensemble, b), np.shape(c)
+    for k, shape in want.items():
+        if tuple(got[k]) != shape:
+            raise ValueError(f"mlp.{fn}: state.{k} has shape {tuple(got[k])}, expected {shape} "
+                             f"for n_in={cfg.n_in}, hidden={cfg.hidden}, n_out={cfg.n_out}, "
+                             f"ensemble={cfg.ensemble}, window={cfg.window}")
 
 
 def _fdtype():
@@ -185,7 +227,7 @@ def init(cfg: MLPConfig, key) -> MLPState:
     zi = jnp.asarray(0, jnp.int32)
     return MLPState(params, _optimizer(cfg).init(params),
                     jnp.zeros((cfg.window, cfg.n_in), dt), jnp.zeros((cfg.window, cfg.n_out), dt),
-                    zi, zi, jax.random.fold_in(key, 1))
+                    zi, zi, jax.random.fold_in(key, 1), config=cfg)
 
 
 def _forward(cfg: MLPConfig, layers, xn):
@@ -228,6 +270,7 @@ def _mean_out(cfg: MLPConfig, params, x):
 def predict(cfg: MLPConfig, state: MLPState, x):
     """Ensemble mean y (n_out,) and ensemble standard deviation (n_out,) at x,
     in output units."""
+    _check_state("predict", cfg, state)
     dt = _fdtype()
     ys = _members(cfg, state.params, _xn(cfg, x, dt)) * _norms(cfg, dt)[1]
     return jnp.mean(ys, axis=0), jnp.std(ys, axis=0)
@@ -236,6 +279,7 @@ def predict(cfg: MLPConfig, state: MLPState, x):
 def jacobian(cfg: MLPConfig, state: MLPState, x):
     """Ensemble-mean prediction y (n_out,) and J = dy/dx (n_out, n_in) by
     forward-mode autodiff, in input/output units."""
+    _check_state("jacobian", cfg, state)
     x = _vector("jacobian", "x", x, cfg.n_in, _fdtype())
     f = lambda x: _mean_out(cfg, state.params, x)
     return f(x), jax.jacfwd(f)(x)
@@ -274,6 +318,7 @@ def update(cfg: MLPConfig, state: MLPState, x, y):
     units. The sample is written over the oldest window row once the window
     is full. A sample with a non-finite entry leaves the model untouched, is
     counted in ``n_skipped`` and returns y_pred = 0."""
+    _check_state("update", cfg, state)
     dt = _fdtype()
     norm_in, norm_out = _norms(cfg, dt)
     x = _vector("update", "x", x, cfg.n_in, dt)
@@ -290,7 +335,7 @@ def update(cfg: MLPConfig, state: MLPState, x, y):
     params, opt_state = _train(cfg, state.params, state.opt_state, X, Y, n_valid, key)
 
     keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new, old)
-    new = MLPState(params, opt_state, X, Y, state.count + 1, state.n_skipped, state.key)
+    new = state._replace(params=params, opt_state=opt_state, X=X, Y=Y, count=state.count + 1)
     old = state._replace(n_skipped=state.n_skipped + 1)
     return keep(new, old), y_pred
 
@@ -300,6 +345,7 @@ def log_readiness(cfg: MLPConfig, state: MLPState, x):
     input units) to the nearest stored sample; -inf with an empty window.
     Differentiable in x (the nearest sample's quadratic; a tie is measure
     zero, as LWPR's max over RFs)."""
+    _check_state("log_readiness", cfg, state)
     dt = _fdtype()
     d2 = jnp.sum((_xn(cfg, x, dt, "log_readiness")[None, :] - state.X) ** 2, axis=-1)
     stored = jnp.arange(cfg.window) < jnp.minimum(state.count, cfg.window)
@@ -312,11 +358,16 @@ def readiness(cfg: MLPConfig, state: MLPState, x):
     return jnp.exp(log_readiness(cfg, state, x))
 
 
-def size(state: MLPState) -> jax.Array:
-    """Samples held in the window (int32)."""
+def size(state: MLPState, cfg: MLPConfig | None = None) -> jax.Array:
+    """Samples held in the window (int32); cfg: the config the state must be made for."""
+    if cfg is not None:
+        _check_state("size", cfg, state)
     return jnp.minimum(state.count, state.X.shape[0]).astype(jnp.int32)
 
 
-def overflow(state: MLPState) -> jax.Array:
-    """Samples evicted from the full window (int32)."""
+def overflow(state: MLPState, cfg: MLPConfig | None = None) -> jax.Array:
+    """Samples evicted from the full window (int32); cfg: the config the state must be
+    made for."""
+    if cfg is not None:
+        _check_state("overflow", cfg, state)
     return jnp.maximum(state.count - state.X.shape[0], 0).astype(jnp.int32)

@@ -405,3 +405,43 @@ def test_lwpr_fused_without_a_compiler_runs_the_xla_path(monkeypatch, capsys, tm
     _close(s, want, rtol=0, atol=0)
     monkeypatch.delenv("CXX")
     assert "no C++ compiler" in lwpr.fused.unavailable(cfg.config)
+
+
+def test_mlp_state_rejects_a_config_it_was_not_made_for():
+    """The state carries its config: another activation or other layer widths are named
+    at every call (a tanh state read as relu predicted 2.03 instead of 0.446)."""
+    cfg = _mlp_cfg(activation="tanh")
+    s = learner.init(cfg, jax.random.PRNGKey(0))
+    x = jnp.zeros(N_IN)
+    relu = _mlp_cfg(activation="relu")
+    for call in (lambda c: learner.predict(c, s, x), lambda c: learner.jacobian(c, s, x),
+                 lambda c: learner.update(c, s, x, jnp.zeros(N_OUT)),
+                 lambda c: learner.readiness(c, s, x), lambda c: learner.size(c, s),
+                 lambda c: learner.overflow(c, s), lambda c: _predict(c, s, x)):
+        with pytest.raises(ValueError, match=r"state was made for another MLPConfig: "
+                           r"activation='tanh' \(cfg: 'relu'\)"):
+            call(relu)
+    wide = _mlp_cfg(hidden=(8, 8))
+    s2 = learner.init(wide, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"hidden=\(8, 8\) \(cfg: \(16,\)\)"):
+        learner.predict(_mlp_cfg(hidden=(16,)), s2, x)
+    # a state assembled by hand (no config) is checked by its shapes
+    bare = s2._replace(config=None)
+    with pytest.raises(ValueError, match=r"state has 3 layers, expected 2 for hidden=\(16,\)"):
+        learner.predict(_mlp_cfg(hidden=(16,)), bare, x)
+    with pytest.raises(ValueError, match=r"state.params\[0\].W has shape \(2, 2, 8\), expected "
+                       r"\(2, 2, 16\)"):
+        learner.predict(_mlp_cfg(hidden=(16, 8)), bare, x)
+    np.testing.assert_allclose(learner.predict(wide, bare, x)[0], learner.predict(wide, s2, x)[0])
+
+
+def test_fit_names_a_stream_of_the_wrong_shape():
+    for name in sorted(CFGS):
+        cfg = CFGS[name]()
+        s = learner.init(cfg, jax.random.PRNGKey(0))
+        X, Y = _data(5)
+        with pytest.raises(ValueError, match=r"learner.fit: X has shape \(2, 5\), expected "
+                           r"\(T, 2\)"):
+            learner.fit(cfg, s, X.T, Y)
+        with pytest.raises(ValueError, match=r"learner.fit: X has 5 rows and Y 4"):
+            learner.fit(cfg, s, X, Y[:4])

@@ -13,7 +13,9 @@ NotImplementedError naming it.
 
 `build(source)` compiles a C++ source (with XLA's FFI headers, from jaxlib)
 into a shared library, kept under a cache directory by the hash of its
-source, compiler and flags, so that a later process loads it.
+source, compiler and flags, so that a later process loads it; a stamp beside
+it records that key and the library's sha256, checked before it is handed
+back (a changed or swapped file is built again).
 """
 
 from __future__ import annotations
@@ -308,7 +310,7 @@ def build(source: str) -> str:
                          .encode()).hexdigest()[:24]
     folder = cache_dir()
     path = os.path.join(folder, f"{key}.so")
-    if os.path.exists(path):
+    if _kept(path, key):
         return path
     os.makedirs(folder, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
@@ -321,5 +323,29 @@ def build(source: str) -> str:
         if res.returncode != 0:
             raise RuntimeError(f"jlearn.cgen: compiling a kernel failed ({shlex.join(cmd)}):\n"
                                f"{res.stderr[-4000:]}")
+        with open(out, "rb") as fh:
+            digest = hashlib.sha256(fh.read()).hexdigest()
+        stamp = os.path.join(tmp, "kernel.sha256")
+        with open(stamp, "w") as fh:
+            fh.write(f"{key} {digest}\n")
         os.replace(out, path)  # atomic: a concurrent build leaves one whole file
+        os.replace(stamp, _stamp(path))
     return path
+
+
+def _stamp(path: str) -> str:
+    """The file beside a kept library that records what it was built for."""
+    return path[:-len(".so")] + ".sha256"
+
+
+def _kept(path: str, key: str) -> bool:
+    """Whether `path` is the library built for `key`, unchanged since: its stamp names
+    `key` and the sha256 of its bytes (one hash of a file of some 100 kB, read once per
+    process). A library that fails this is built again, never loaded."""
+    try:
+        with open(_stamp(path)) as fh:
+            got_key, digest = fh.read().split()
+        with open(path, "rb") as fh:
+            return got_key == key and hashlib.sha256(fh.read()).hexdigest() == digest
+    except (OSError, ValueError):
+        return False

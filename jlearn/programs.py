@@ -12,8 +12,10 @@ while JAX has no cache directory, for arguments spread over several devices, and
 closure (whose name does not say its values).
 
 A program kept here is compiled afresh rather than read from JAX's cache (_without_jax_cache
-says why). A file that does not load (another jaxlib, a torn write) is compiled again and
-replaced; a program that cannot be serialized runs through jax.jit.
+says why). A file holds its full key and the sha256 of its payload, checked before the
+payload is read: a file that fails (changed bytes, another key's file copied over it) or
+does not load (another jaxlib) is compiled again and replaced; a program that cannot be
+serialized runs through jax.jit.
 """
 
 from __future__ import annotations
@@ -107,6 +109,25 @@ def _on_default_device(leaf) -> bool:
     return len(devs) == 1 and next(iter(devs)) == jax.devices()[0]
 
 
+_MAGIC = b"jlearn-program 1\n"
+
+
+def _pack(key: str, blob: bytes) -> bytes:
+    """A kept file: magic line, the full key, the payload's sha256, the payload."""
+    return _MAGIC + f"{key}\n{hashlib.sha256(blob).hexdigest()}\n".encode() + blob
+
+
+def _unpack(data: bytes, key: str) -> bytes | None:
+    """The payload of a kept file made for `key` whose bytes are unchanged, else None."""
+    if not data.startswith(_MAGIC):
+        return None
+    parts = data[len(_MAGIC):].split(b"\n", 2)
+    if len(parts) != 3 or parts[0].decode(errors="replace") != key:
+        return None
+    blob = parts[2]
+    return blob if hashlib.sha256(blob).hexdigest().encode() == parts[1] else None
+
+
 class _Program:
     """A jitted function whose executables are also kept on disk (module docstring)."""
 
@@ -160,9 +181,11 @@ class _Program:
         if os.path.isfile(path):
             try:
                 with open(path, "rb") as fh:
-                    payload, in_tree, out_tree = pickle.load(fh)
-                exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
-            except Exception:  # another jaxlib, a torn file: compile it again
+                    blob = _unpack(fh.read(), key)
+                if blob is not None:
+                    payload, in_tree, out_tree = pickle.loads(blob)
+                    exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+            except Exception:  # another jaxlib: compile it again
                 exe = None
         if exe is None:
             fresh = _without_jax_cache()
@@ -179,7 +202,7 @@ class _Program:
             os.makedirs(root, exist_ok=True)
             tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
             with open(tmp, "wb") as fh:
-                fh.write(blob)
+                fh.write(_pack(key, blob))
             os.replace(tmp, path)
         self.loaded[key] = exe
         return exe

@@ -9,6 +9,7 @@ agree to a few units in the last place (libm's and XLA's own approximations).
 from __future__ import annotations
 
 import ctypes
+import os
 import itertools
 
 import jax
@@ -147,3 +148,53 @@ def test_missing_compiler_is_named(monkeypatch):
 def test_dtype_without_cpp_type_is_named():
     with pytest.raises(NotImplementedError, match="float16"):
         compiled(lambda a: a * 2, [np.float16], np.float16)
+
+
+def _kernel(tag: str) -> str:
+    return (cgen.PRELUDE + f"// {tag}\n"
+            'extern "C" double f(double x) { return 3.0 * x + 1.0; }\n')
+
+
+def _call_copy(path, tmp_path, name):
+    """f(2.0) from a copy of the library under a fresh name (a process loads a path once)."""
+    import shutil
+
+    copy = tmp_path / f"{name}.so"
+    shutil.copy(path, copy)
+    f = ctypes.CDLL(str(copy)).f
+    f.restype, f.argtypes = ctypes.c_double, [ctypes.c_double]
+    return f(2.0)
+
+
+def test_a_changed_or_swapped_kernel_is_built_again(tmp_path, monkeypatch):
+    """The stamp beside a kept library names its key and sha256: a one-bit flip, or another
+    key's library and stamp copied over it, is built again, never handed back."""
+    import subprocess
+
+    monkeypatch.setattr(cgen, "cache_dir", lambda: str(tmp_path / "kernels"))
+    cgen.host()  # (cached) before counting the compiler's runs
+    builds = []
+    run = subprocess.run
+    monkeypatch.setattr(cgen.subprocess, "run", lambda *a, **k: builds.append(a) or run(*a, **k))
+    cgen.build.cache_clear()
+    a, b = cgen.build(_kernel("a")), cgen.build(_kernel("b"))
+    assert len(builds) == 2 and _call_copy(a, tmp_path, "a0") == 7.0
+    good = open(a, "rb").read()
+    cgen.build.cache_clear()
+    assert cgen.build(_kernel("a")) == a and len(builds) == 2  # kept: not built again
+
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0x10
+    open(a, "wb").write(bytes(flipped))
+    cgen.build.cache_clear()
+    assert cgen.build(_kernel("a")) == a and len(builds) == 3
+    assert open(a, "rb").read() != bytes(flipped)
+    assert _call_copy(a, tmp_path, "a1") == 7.0
+
+    for ext in (".so", ".sha256"):  # b's library and stamp copied over a's
+        open(a[:-3] + ext, "wb").write(open(b[:-3] + ext, "rb").read())
+    cgen.build.cache_clear()
+    assert cgen.build(_kernel("a")) == a and len(builds) == 4
+    assert _call_copy(a, tmp_path, "a2") == 7.0
+    assert open(a[:-3] + ".sha256").read().split()[0] == os.path.basename(a)[:-3]
+    cgen.build.cache_clear()

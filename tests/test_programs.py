@@ -146,3 +146,37 @@ def test_a_new_process_loads_the_program_with_its_lapack_kernels(tmp_path):
     assert plain[1] == made[1] == "1" and loaded[1] == "0"
     assert plain[3:] == made[3:] == loaded[3:]
     assert len(os.listdir(tmp_path / programs.SUBDIR)) == 1
+
+
+def test_a_changed_or_swapped_program_file_is_compiled_again(kept):
+    """A kept file holds its full key and its payload's sha256: another key's file copied
+    over it, or one flipped bit, is compiled again (never loaded) and gives jit's numbers."""
+    f = programs.jit(_fresh(), static_argnums=0)
+    a, b = _args()
+    f(Cfg(), a, b)
+    f(Cfg(scale=3.0), a, b)
+    want = jax.jit(_fresh(), static_argnums=0)(Cfg(scale=3.0), a, b)
+    paths = sorted(os.path.join(kept, p) for p in os.listdir(kept))
+    assert len(paths) == 2
+    files = {p: open(p, "rb").read() for p in paths}
+    for src, dst in ((paths[0], paths[1]), (paths[1], paths[0])):
+        open(dst, "wb").write(files[src])  # the other key's program under this key's name
+    f.clear_cache()
+    TRACES.clear()
+    got = f(Cfg(scale=3.0), a, b)
+    assert len(TRACES) == 1  # compiled again, not loaded
+    np.testing.assert_array_equal(got["x"], want["x"])
+
+    for p in paths:  # one bit of each payload flipped
+        data = bytearray(open(p, "rb").read())
+        data[-100] ^= 0x01
+        open(p, "wb").write(bytes(data))
+    f.clear_cache()
+    TRACES.clear()
+    got = f(Cfg(scale=3.0), a, b)
+    assert len(TRACES) == 1
+    np.testing.assert_array_equal(got["x"], want["x"])
+    f.clear_cache()
+    TRACES.clear()
+    f(Cfg(scale=3.0), a, b)  # the file written again loads
+    assert TRACES == []

@@ -20,8 +20,6 @@ defaults:
   - experiment: reach
   - override hydra/job_logging: stdout  # a job's log on the console only: no <job>/app.log
 
-sweep_name: paper
-
 hydra:
   mode: MULTIRUN
   job_logging:

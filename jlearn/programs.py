@@ -4,12 +4,13 @@ JAX's persistent compilation cache keys a program by its lowered module, so a pr
 finds a program there has still traced and lowered it, which for the reaching protocol's
 batched programs costs seconds per program and job. `jit` here keys a program by what
 determines it instead: the function, its static arguments (frozen config dataclasses, whose
-repr is their value), the abstract values of the other arguments, the jlearn source, JAX's
-version and trace-affecting flags, XLA_FLAGS and the backend. The executable is serialized
-(jax.experimental.serialize_executable) under JAX's cache directory, in `jlearn-programs/`,
-and loaded by a later process without tracing. It is jax.jit on accelerators (`directory`),
-while JAX has no cache directory, for arguments spread over several devices, and for a
-closure (whose name does not say its values).
+repr is their value), the abstract values of the other arguments, the jlearn source that
+can compute a number (jlearn.source: the code identity results use too, so that editing a
+report keeps every program), JAX's version and trace-affecting flags, XLA_FLAGS and the
+backend. The executable is serialized (jax.experimental.serialize_executable) under JAX's
+cache directory, in `jlearn-programs/`, and loaded by a later process without tracing. It is
+jax.jit on accelerators (`directory`), while JAX has no cache directory, for arguments
+spread over several devices, and for a closure (whose name does not say its values).
 
 A program kept here is compiled afresh rather than read from JAX's cache (_without_jax_cache
 says why). A file holds its full key and the sha256 of its payload, checked before the
@@ -31,23 +32,16 @@ from collections.abc import Callable, Sequence
 import jax
 import jaxlib
 
+from jlearn import source
+
 SUBDIR = "jlearn-programs"
-_PACKAGE = os.path.dirname(os.path.abspath(__file__))
 
 
 @functools.cache
 def source_hash() -> str:
-    """sha256 of every Python file and MJCF model of the installed jlearn package."""
-    h = hashlib.sha256()
-    for root, dirs, files in os.walk(_PACKAGE):
-        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
-        for f in sorted(files):
-            if f.endswith((".py", ".xml")):
-                p = os.path.join(root, f)
-                h.update(os.path.relpath(p, _PACKAGE).encode())
-                with open(p, "rb") as fh:
-                    h.update(fh.read())
-    return h.hexdigest()
+    """The code identity of every module that can compute a number (jlearn.source.digest:
+    the one results share), read once per process."""
+    return source.digest()
 
 
 def directory() -> str | None:

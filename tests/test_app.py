@@ -7,6 +7,7 @@ import dataclasses
 import itertools
 import os
 import re
+import shutil
 import subprocess
 import sys
 import threading
@@ -18,7 +19,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from jlearn import app, reach, results
+from jlearn import app, programs, reach, results, source
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
 SWEEPS = app.SWEEPS_DIR
@@ -346,7 +347,7 @@ def test_signature_is_config_and_code(monkeypatch):
     for o in ("experiment.tol=0.2", "method=naive", "arm.wrap=first", "lwpr.init_D=800",
               "experiment.precision=float32"):
         assert app.signature(_compose([o])) != s, o
-    monkeypatch.setattr(app, "code_hash", lambda kind, arm=None: "edited")
+    monkeypatch.setattr(app.identity, "code_hash", lambda kind, arm=None: "edited")
     assert app.signature(_compose()) != s
 
 
@@ -619,7 +620,7 @@ def test_layers_nothing_imports_app():
         for f in files:
             p = os.path.join(d, f)
             rel = os.path.relpath(p, pkg)
-            if not f.endswith(".py") or rel in ("app.py", "__main__.py"):
+            if not f.endswith(".py") or rel.split(os.sep)[0] == "app" or rel == "__main__.py":
                 continue
             assert "jlearn.app" not in _imports(p), rel
     assert not any("scenario" in m for m in _imports(os.path.join(pkg, "drive", "plots.py")))
@@ -636,12 +637,53 @@ def test_code_files_follow_each_experiments_imports():
     for f in ("drive/scenario.py", "drive/camera.py", "gist.py", "pca.py", "lwpr/rule.py"):
         assert f in drive, f
     assert "reach.py" not in drive and "drive/scenario.py" not in reach
-    assert not any(f.startswith("report") or f in ("app.py", "results.py") for f in reach + drive)
+    assert not any(f.startswith(("report", "app/")) or f == "results.py" for f in reach + drive)
     assert app.code_hash("reach") != app.code_hash("drive")
     assert app.code_files("reach", "planar3") == [f for f in reach if not f.endswith(
         ".xml") or f == "models/planar3.xml"]
     with pytest.raises(ValueError, match="'nope'"):
         app.code_files("nope")
+
+
+def test_one_code_identity_for_results_and_kept_programs(tmp_path, monkeypatch):
+    """A job's signature and the kept programs' keys read one code identity (jlearn.source):
+    every experiment's files are among the programs' files; editing a report or the app
+    keeps both, editing the protocol changes both."""
+    assert programs.source_hash() == source.digest()
+    pkg = tmp_path / "jlearn"
+    shutil.copytree(source.ROOT, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(source, "ROOT", str(pkg))
+    source.files.cache_clear()
+    try:
+        every = set(source.files())
+        assert not any(f.startswith(("app/", "report/")) or f in ("results.py", "stats.py")
+                       for f in every)
+        for kind in app.identity.ENTRY:
+            assert set(app.code_files(kind)) <= every, kind
+        before = source.digest(), app.code_hash("reach"), app.code_hash("drive")
+        for rel in ("report/__init__.py", "app/jobs.py", "stats.py"):
+            with open(pkg / rel, "a") as fh:
+                fh.write("\n# edited\n")
+        assert (source.digest(), app.code_hash("reach"), app.code_hash("drive")) == before
+        with open(pkg / "reach.py", "a") as fh:
+            fh.write("\n# edited\n")
+        after = source.digest(), app.code_hash("reach"), app.code_hash("drive")
+        assert after[0] != before[0] and after[1] != before[1] and after[2] == before[2]
+    finally:
+        source.files.cache_clear()
+
+
+def test_noise_levels_are_declared_once_in_the_noise_group():
+    """NoiseConf declares no levels of its own: the noise group's files do (paper: the
+    chapter's three levels, the default)."""
+    assert all(f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+               for f in dataclasses.fields(app.NoiseConf))
+    for option in _options("noise"):
+        want = OmegaConf.load(os.path.join(app.CONFIG_DIR, "noise", f"{option}.yaml"))
+        got = _compose([f"noise={option}"]).noise
+        assert OmegaConf.to_container(got) == OmegaConf.to_container(want), option
+    assert list(_compose().noise.levels) == list(OmegaConf.load(
+        os.path.join(app.CONFIG_DIR, "noise", "paper.yaml")).levels)
 
 
 @pytest.mark.parametrize("version", [(0, 10, 2), (0, 11, 2)])
@@ -650,7 +692,7 @@ def test_cpu_fusion_flag_follows_the_experiment(monkeypatch, version):
     experiment only; false turns them off anywhere; a setting already in XLA_FLAGS wins.
     With a jaxlib whose XLA has no such flag (0.11.1 on) nothing is set, false is a config
     error and the flag in XLA_FLAGS is named instead of XLA aborting."""
-    monkeypatch.setattr(app, "_jaxlib_version", lambda: version)
+    monkeypatch.setattr(app.backend, "_jaxlib_version", lambda: version)
     known = version < (0, 11, 1)
     assert app.cpu_fusion_flag_known() == known
     for enabled, kind, want_off in ((None, "reach_pose", True), (None, "reach", False),

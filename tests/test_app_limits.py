@@ -120,7 +120,7 @@ def test_the_largest_values_that_fit_pass():
 def test_a_failing_job_shows_its_own_error_not_the_reports(tmp_path):
     """hydra.mode=RUN with the report on: the job's error (here a platform that does not
     start, named as jax.platforms) and no report of the failed job."""
-    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(app.__file__)))
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(app.paths.PACKAGE))
     env.pop("JAX_PLATFORMS", None)
     p = subprocess.run([sys.executable, "-m", "jlearn", "hydra.mode=RUN", "jax.platforms=bogus",
                         f"out={tmp_path}", "progress=false"], capture_output=True, text=True,

@@ -15,7 +15,7 @@ import pytest
 
 from jlearn import app
 
-ROOT = Path(app.__file__).resolve().parent.parent
+ROOT = Path(app.paths.PACKAGE).resolve().parent
 
 
 def _setuptools():

@@ -244,7 +244,7 @@ def _mean_ci(x, n_boot, level):
     return float(x.mean()), float(lo), float(hi)
 
 
-def claims(rows, n_boot: int = 10000, level: float = 0.95) -> list:
+def claims(rows, n_boot: int = stats.N_BOOT, level: float = 0.95) -> list:
     """One dict per claim the rows can test: key, sentence, criterion, n (seeds),
     rate (fraction of seeds meeting the criterion) with its percentile
     bootstrap CI over seeds (rate_lo, rate_hi; NaN for one seed), and the

@@ -2,6 +2,7 @@
 lwpr.*), converts back to DriveConfig, runs the scenario (a stand-in here) into the job
 folder, writes the outputs from the results file and resumes only on a file that passes."""
 
+import csv
 import dataclasses
 import os
 import subprocess
@@ -239,5 +240,50 @@ def test_cli_runs_the_small_scenario(tmp_path):
     (job,) = [p.parent for p in out.rglob(results.DRIVE_FILE)]
     for f in ("drive_raw.npz", "metrics.md", "run.json", "trajectories.png", app.CONFIG_FILE):
         assert os.path.getsize(job / f) > 0, f
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0 and "skipped" in r.stdout
+
+
+TINY_DRIVE = ["experiment=drive", "experiment.layout=small",
+              "experiment.phases=[{name: demo, laps: 0.5, demo_corners: 2},"
+              " {name: alone, laps: 0.3, learn: false}]", "experiment.camera.size=32",
+              "experiment.gist.image_size=32", "experiment.gist.pad=8", "experiment.gist.n_blocks=4",
+              "experiment.pca_dim=8", "lwpr.max_rfs=16", "progress=false", "hydra.mode=RUN"]
+
+
+def test_cli_runs_a_tiny_scenario_end_to_end(tmp_path):
+    """`jlearn experiment=drive` end to end on tiny phases (a 32-pixel camera, PCA 8): the
+    job's files, the car's motion (speed x dt per frame, on the lane), each phase's modes
+    and training, the metrics table recomputed from the frames, and resume."""
+    from jlearn.drive import operator
+
+    job = tmp_path / "job"
+    args = [sys.executable, "-m", "jlearn", *TINY_DRIVE, f"hydra.run.dir={job}"]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for f in ("drive_raw.npz", "summary.npz", "metrics.md", "metrics.csv", "claims.md",
+              "run.json", "trajectories.png", app.CONFIG_FILE):
+        assert os.path.getsize(job / f) > 0, f
+    a, meta = results.validate(str(job / results.DRIVE_FILE))
+    assert meta["frames"] == {"demo": 300, "alone": 150}
+    cfg = meta["config"]
+    step = cfg["car"]["speed"] * cfg["car"]["dt"]
+    for ph in ("demo", "alone"):
+        xy = np.stack([a[f"{ph}/x"][0], a[f"{ph}/y"][0]], -1).astype(float)
+        np.testing.assert_allclose(np.linalg.norm(np.diff(xy, axis=0), axis=1), step, rtol=1e-3)
+        lw = meta["lane_widths"][ph]
+        assert np.all(np.abs(a[f"{ph}/cross_track"]) < lw / 2)
+        mode = a[f"{ph}/mode"][0]
+        auto = mode == operator.AUTONOMOUS
+        np.testing.assert_array_equal(a[f"{ph}/u_exec"][0][auto], a[f"{ph}/u_pred"][0][auto])
+        np.testing.assert_array_equal(a[f"{ph}/u_exec"][0][~auto], a[f"{ph}/u_teacher"][0][~auto])
+    assert a["demo/mode"][0][0] == operator.MANUAL and a["demo/trained"].any()
+    assert np.all(a["alone/mode"] == operator.AUTONOMOUS) and not a["alone/trained"].any()
+    rows = {row["phase"]: row for row in csv.DictReader(open(job / "metrics.csv"))}
+    for ph in ("demo", "alone"):
+        ct = a[f"{ph}/cross_track"][0].astype(float)
+        lw = meta["lane_widths"][ph]
+        assert float(rows[ph]["ct_max_lw"]) == pytest.approx(np.abs(ct).max() / lw, rel=1e-5)
+        assert int(rows[ph]["n_rfs"]) == int(a[f"{ph}/n_rfs"][0, -1])
     r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0 and "skipped" in r.stdout

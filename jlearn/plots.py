@@ -38,11 +38,31 @@ def color_of(name: str) -> str:
     return _SPARE[sum(map(ord, base)) % len(_SPARE)]
 
 
-def _save(fig, path: str) -> str:
+# How every figure is saved (savefig): a PNG of DPI dots per inch in at most PALETTE colours.
+# A figure's lines, fills, text and their anti-aliasing need few colours, and a palette PNG
+# of them is 3-4 times smaller than the full-colour one (results/ commits the figures).
+DPI = 100
+PALETTE = 64
+
+
+def savefig(fig, path: str, dpi: int = DPI, tight: bool = True) -> str:
+    """Write `fig` to `path` as a PNG quantized to PALETTE colours and close it; tight: crop
+    to what is drawn. Returns path. The palette is an octree's, which gives every distinct
+    hue of the figure its own entry (a median cut merges a thin line's colour into a large
+    gray area); no dither, so that flat areas stay flat."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
     with warnings.catch_warnings():  # long sweep labels may defeat the layout engine
         warnings.simplefilter("ignore", UserWarning)
-        fig.savefig(path, dpi=120, bbox_inches="tight")
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None)
     plt.close(fig)
+    buf.seek(0)
+    img = Image.open(buf).convert("RGB").quantize(
+        colors=PALETTE, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+    img.save(path, format="PNG", optimize=True)
     return path
 
 
@@ -80,7 +100,7 @@ def moves_per_point(curves: Sequence[Tuple[str, np.ndarray, np.ndarray]], title:
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     _legend_outside(ax)
-    return _save(fig, path)
+    return savefig(fig, path)
 
 
 def run_means(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str,
@@ -116,7 +136,7 @@ def run_means(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str,
     fig.suptitle(f"Per-run means over the last {sl.stop - sl.start} evaluation points{cap}; "
                  "diamond = mean, circles = outliers")
     fig.tight_layout()
-    return _save(fig, path)
+    return savefig(fig, path)
 
 
 def lwpr_size(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str) -> str:
@@ -135,4 +155,4 @@ def lwpr_size(groups: Dict[str, List[Tuple[str, np.ndarray]]], path: str) -> str
         axes[0, -1].legend(handles, labels, fontsize=8, loc="upper left",
                            bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
-    return _save(fig, path)
+    return savefig(fig, path)

@@ -169,12 +169,50 @@ def test_the_committed_paper_tables_rebuild_from_the_summaries(tmp_path):
 
 
 def test_tracked_results_stay_small():
-    """Tables, figures and summaries only: at most 16 MB in all, no file over 1 MB."""
+    """Tables, figures and summaries only: at most 8 MB in all (6.4 MB now), no file over
+    1 MB; every figure a palette PNG (plots.savefig) of at most 200 kB (108 kB now)."""
+    from PIL import Image
+
     sizes = {f: os.path.getsize(os.path.join(ROOT, f)) for f in _tracked("results")
              if os.path.exists(os.path.join(ROOT, f))}
     big = {f: s for f, s in sizes.items() if s > 1_000_000}
     assert not big, big
-    assert sum(sizes.values()) <= 16_000_000, sum(sizes.values())
+    assert sum(sizes.values()) <= 8_000_000, sum(sizes.values())
+    figures = [f for f in sizes if f.endswith(".png")]
+    assert figures
+    for f in figures:
+        assert sizes[f] <= 200_000 and Image.open(os.path.join(ROOT, f)).mode == "P", f
+
+
+def test_figures_are_saved_as_small_palette_pngs_that_keep_their_colours(tmp_path):
+    """plots.savefig: a palette PNG of at most PALETTE colours, several times smaller than
+    matplotlib's own, in which each drawn line's colour is still there."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgb
+    from PIL import Image
+
+    from jlearn import plots
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        x = np.linspace(0, 10, 400)
+        for k, c in enumerate(("tab:red", "tab:blue", "tab:green")):
+            ax.plot(x, np.sin(x + k), color=c, lw=2)
+        ax.fill_between(x, -0.5, 0.5, color="tab:gray", alpha=0.2)
+        ax.imshow(np.random.default_rng(0).random((64, 64)), extent=(0, 3, -1, 1), cmap="gray")
+        return fig
+
+    path = plots.savefig(figure(), str(tmp_path / "f.png"))
+    full = tmp_path / "full.png"
+    figure().savefig(full, dpi=plots.DPI, bbox_inches="tight")
+    img = Image.open(path)
+    assert img.format == "PNG" and img.mode == "P"
+    assert len(img.getcolors()) <= plots.PALETTE
+    assert os.path.getsize(path) < 0.5 * os.path.getsize(full)
+    rgb = np.asarray(img.convert("RGB")).reshape(-1, 3).astype(int)
+    for c in ("tab:red", "tab:blue", "tab:green"):
+        want = np.round(np.array(to_rgb(c)) * 255)
+        assert np.abs(rgb - want).sum(axis=1).min() <= 24, c
 
 
 def test_summary_current_is_of_the_full_files_signature_and_date(tmp_path):

@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jlearn import plots  # noqa: E402
 from jlearn.drive.operator import AUTONOMOUS, CORRECTION, MANUAL  # noqa: E402
 
 STYLE = {  # manual and corrections drawn over the autonomous laps that pass there again
@@ -25,9 +26,7 @@ STYLE = {  # manual and corrections drawn over the autonomous laps that pass the
 
 
 def _save(fig, path):
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return plots.savefig(fig, path, tight=False)
 
 
 def _runs(mode):

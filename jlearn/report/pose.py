@@ -356,9 +356,7 @@ def _figures(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
         axes[0].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         axes[1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         path = os.path.join(out_dir, f"{fname}.png")
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        made.append(path)
+        made.append(plots.savefig(fig, path))
     made.append(plots.run_means({k: [(c.name, c.a["moves"]) for c in v] for k, v in by_noise.items()},
                                 os.path.join(out_dir, "run_means.png"), last_n,
                                 int(cells[0].cfg["max_moves"])))

@@ -21,7 +21,7 @@ def _reach(rng, max_moves=100):
     arrays = {"moves": moves, "error": error, "true_error": error, "reached": moves < max_moves,
               "n_updates": np.cumsum(moves, -1).astype(np.int32),
               "n_rfs": (3 + np.cumsum(moves, -1) // 9).astype(np.int32),
-              "targets": rng.normal(size=(S, R, T, 2)),
+              "targets": np.repeat(rng.normal(size=(1, R, T, 2)), S, axis=0),
               "cluster": np.broadcast_to(np.arange(T) % 4, (S, R, T)).astype(np.int32),
               "n_overflow": np.zeros((S, R), np.int32)}
     meta = {"experiment": "reach", "sweep_name": "t", "label": "naive", "tag": "",
@@ -120,6 +120,7 @@ def test_a_report_from_summaries_equals_the_report_from_full_files(tmp_path):
         arrays, meta = _reach(rng)
         arrays["moves"] = np.minimum(rng.poisson(rate, (S, R, T)) + 1, 100).astype(np.int32)
         arrays["reached"] = arrays["moves"] < 100
+        arrays["n_updates"] = np.cumsum(arrays["moves"], -1).astype(np.int32)
         meta.update(label=label, method=label)
         d = full / f"method={label}"
         d.mkdir(parents=True)

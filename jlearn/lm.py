@@ -83,8 +83,8 @@ def _check_h(fn: str, h) -> None:
 
 def _check_system(fn: str, J, r) -> None:
     sj, sr = jnp.shape(J), jnp.shape(r)
-    if len(sj) != 2:
-        raise ValueError(f"lm.{fn}: J has shape {sj}, expected (m, n)")
+    if len(sj) != 2 or 0 in sj:
+        raise ValueError(f"lm.{fn}: J has shape {sj}, expected (m, n) with m, n >= 1")
     if sr != (sj[0],):
         raise ValueError(f"lm.{fn}: r has shape {sr}, expected ({sj[0]},) (one residual "
                          f"per row of J {sj})")
@@ -228,21 +228,23 @@ def solve(fun: Callable[[jax.Array], jax.Array], q0: jax.Array, lam0=1.0,
     the pieces.
     """
     _check_damping(damping)
-    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
-        raise ValueError(f"lm.solve: max_iter={max_iter!r} must be an int >= 1")
+    if (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer))
+            or not 1 <= max_iter <= 2**31 - 1):
+        raise ValueError(f"lm.solve: max_iter={max_iter!r} must be an int in [1, 2**31 - 1] "
+                         "(the trial counter is int32)")
     _check_lam("solve", "lam0", lam0)
     _check_h("solve", h)
     t = _concrete(tol)
     if t is not None and not (np.isfinite(t) and t >= 0):
         raise ValueError(f"lm.solve: tol={tol!r} must be finite and >= 0")
     q0 = jnp.asarray(q0)
-    if q0.ndim != 1:
-        raise ValueError(f"lm.solve: q0 has shape {q0.shape}, expected (n,)")
+    if q0.ndim != 1 or q0.shape[0] < 1:
+        raise ValueError(f"lm.solve: q0 has shape {q0.shape}, expected (n,) with n >= 1")
     if not jnp.issubdtype(q0.dtype, jnp.floating):
         q0 = q0.astype(jnp.result_type(float))
     r0 = jnp.asarray(fun(q0))
-    if r0.ndim != 1:
-        raise ValueError(f"lm.solve: fun(q0) has shape {r0.shape}, expected (m,)")
+    if r0.ndim != 1 or r0.shape[0] < 1:
+        raise ValueError(f"lm.solve: fun(q0) has shape {r0.shape}, expected (m,) with m >= 1")
     state0 = init(q0, r0, lam0)
     status0 = jnp.where(~jnp.all(jnp.isfinite(r0)), NON_FINITE,
                         jnp.where(state0.cost <= 0, ZERO_COST, MAX_ITER))

@@ -136,3 +136,13 @@ def test_a_folder_where_a_job_writes_stops_it_before_it_runs(tmp_path):
     with pytest.raises(RuntimeError, match="results.npz is not a file jlearn wrote"):
         app.check_job_files(str(tmp_path))
     app.check_job_files(str(tmp_path / "empty"))  # nothing there: fine
+
+
+def test_a_job_folder_name_too_long_for_the_file_system_is_named(tmp_path):
+    from jlearn.app import paths
+
+    long = tmp_path / "out" / ("experiment.tol=0.1," * 20)
+    msg = paths.folder_name_problem([str(tmp_path / "short"), str(long)], "hydra.run.dir")
+    assert msg.startswith("the job folder name 'experiment.tol=0.1,") and "380 bytes" in msg
+    assert "set hydra.run.dir to a shorter name" in msg
+    assert paths.folder_name_problem([str(tmp_path / "short")], "hydra.run.dir") is None

@@ -278,6 +278,10 @@ BAD_LM = [
     (lambda: lm.solve(rosenbrock, jnp.zeros(2), h=0.0), "h=0.0"),
     (lambda: lm.solve(rosenbrock, jnp.zeros(2), tol=-1.0), "tol=-1.0"),
     (lambda: lm.solve(rosenbrock, jnp.zeros((2, 1))), r"q0 has shape \(2, 1\)"),
+    (lambda: lm.solve(rosenbrock, jnp.zeros(0)), r"q0 has shape \(0,\), expected \(n,\) with n >= 1"),
+    (lambda: lm.solve(lambda q: q[:0], jnp.zeros(2)), r"fun\(q0\) has shape \(0,\)"),
+    (lambda: lm.solve(rosenbrock, jnp.zeros(2), max_iter=2**31), "max_iter=2147483648"),
+    (lambda: lm.step(jnp.zeros((2, 0)), jnp.zeros(2), 1.0), r"J has shape \(2, 0\), expected"),
 ]
 
 

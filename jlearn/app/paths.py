@@ -2,7 +2,7 @@
 and folder, and the folder of the running Hydra job."""
 
 import os
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 from hydra.core.hydra_config import HydraConfig
 
@@ -44,3 +44,23 @@ def job_dir(cfg=None) -> str:
     """The running job's output folder (the working folder outside a Hydra job)."""
     hc = hydra_config()
     return hc.runtime.output_dir if hc is not None else os.getcwd()
+
+
+def folder_name_problem(dirs: Sequence[str], setting: str) -> Optional[str]:
+    """Why a job folder cannot be made (its name, from its overrides, is longer than the
+    file system takes: NAME_MAX bytes), None if every one can; found before any job starts."""
+    for d in dirs:
+        path = os.path.abspath(str(d))
+        parent = os.path.dirname(path)
+        while parent and not os.path.isdir(parent):
+            parent = os.path.dirname(parent)
+        try:
+            limit = os.pathconf(parent or "/", "PC_NAME_MAX")
+        except (OSError, ValueError):
+            limit = 255
+        for part in path.split(os.sep):
+            if len(part.encode()) > limit:
+                return (f"the job folder name {part[:48]!r}... is {len(part.encode())} bytes, "
+                        f"more than the {limit} this file system takes; set {setting} to a "
+                        "shorter name")
+    return None

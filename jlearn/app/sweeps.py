@@ -12,7 +12,7 @@ from omegaconf import DictConfig
 
 from jlearn.app.backend import BASIC_LAUNCHER, setup_jax
 from jlearn.app.jobs import log, show_progress
-from jlearn.app.paths import RESULTS_FILE, SWEEPS_ARGS, job_dir_name
+from jlearn.app.paths import RESULTS_FILE, SWEEPS_ARGS, folder_name_problem, job_dir_name
 from jlearn.app.schemas import ConfigError, JaxConf, experiment_config, experiment_kind, to_plain
 
 
@@ -75,8 +75,11 @@ class JLearnCallback(Callback):
             setup_jax(JaxConf(**to_plain(config.jax)), config.hydra.launcher.get("_target_"),
                       experiment_kind(config))
             experiment_config(config)
+            bad = folder_name_problem(sweep_job_dirs(config), "hydra.sweep.subdir")
         except ConfigError as e:
             raise SystemExit(f"jlearn: invalid config: {e}") from None
+        if bad:
+            raise SystemExit(f"jlearn: invalid config: {bad}")
         if config.hydra.launcher.get("_target_") == BASIC_LAUNCHER and show_progress(
                 config.progress):
             from tqdm.auto import tqdm
@@ -89,6 +92,9 @@ class JLearnCallback(Callback):
             experiment_config(config)
         except ConfigError as e:
             raise SystemExit(f"jlearn: invalid config: {e}") from None
+        bad = folder_name_problem([config.hydra.run.dir], "hydra.run.dir")
+        if bad:
+            raise SystemExit(f"jlearn: invalid config: {bad}")
 
     def on_job_end(self, config: DictConfig, job_return: Any, **kwargs: Any) -> None:
         if self._bar is not None:

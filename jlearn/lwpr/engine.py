@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jlearn.lwpr import rule
+from jlearn.lwpr import rule, slots
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.rule import RFState
 
@@ -498,9 +498,9 @@ def _update_sub(cfg: LWPRConfig, ex: Execution, store, blank: RFState, xn, yn, o
     K = cfg.max_rfs
     rf = _view(blank, store)
 
-    # Step 2: activations and the two most active RFs.
+    # Step 2: activations, the two most active RFs and the first free slot.
     dx, w = rule.activation(cfg, rf, xn)
-    i1, w1, i2, w2 = rule.top_two(w)
+    v = slots.of_slots(w, rf.active)
     part = rule.participates(rf, w) & ok
 
     # Step 3: learn in every participating RF.
@@ -510,19 +510,17 @@ def _update_sub(cfg: LWPRConfig, ex: Execution, store, blank: RFState, xn, yn, o
     else:
         store, num, den, proj_overflow = _learn(cfg, ex, store, blank, w, part, dx, xn, yn)
 
-    # Step 4: add an RF in the first free slot, or prune.
-    need = rule.needs_rf(cfg, w1) & ok
-    active = _view(blank, store).active
-    has_free = ~jnp.all(active)
-    slot = jnp.argmax(~active)
-    overflow = (need & ~has_free).astype(jnp.int32)
-    two = _view(blank, _rows(store, jnp.stack([i1, i2])))
+    # Step 4: add an RF in the first free slot, or prune (learning changes no
+    # slot's `active`, so the visit's free slot holds).
+    s4 = slots.step4(cfg, v, K, ok)
+    two = _view(blank, _rows(store, jnp.stack([v.i1, v.i2])))
     near = jax.tree_util.tree_map(lambda a: a[0], two)
-    store = _set_row(store, slot, rule.new_rf(cfg, blank, near, w1, xn, yn), need & has_free)
-    prune = (~need) & rule.prunes(cfg, w2) & ok
-    victim = jnp.where(rule.prune_first(cfg, two.D[0], two.D[1]), i1, i2)
-    store = _deactivate(store, prune & (jnp.arange(K) == victim))
-    return store, num, den, overflow, proj_overflow, prune.astype(jnp.int32)
+    store = _set_row(store, jnp.minimum(v.free, K - 1),
+                     rule.new_rf(cfg, blank, near, v.w1, xn, yn), s4.add)
+    victim = jnp.where(rule.prune_first(cfg, two.D[0], two.D[1]), v.i1, v.i2)
+    store = _deactivate(store, s4.prune & (jnp.arange(K) == victim))
+    return (store, num, den, s4.overflow.astype(jnp.int32), proj_overflow,
+            s4.prune.astype(jnp.int32))
 
 
 def _consts(cfg):

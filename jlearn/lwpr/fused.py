@@ -12,8 +12,10 @@ sample
   `engine._update_sub` does.
 The arithmetic is the rule's own: `rule.activation`, `rule.learn`,
 `rule.new_rf` and `rule.prune_first` are traced for one RF and evaluated
-element by element; only the bookkeeping (top two, first free slot, lists,
-counters) is written here. Two kernels of this design:
+element by element; the bookkeeping (the two most active, the first free
+slot, what step 4 does) is `jlearn.lwpr.slots`', as the engine's; only the
+lists of participating slots and the counters are written here. Two
+kernels of this design:
 - on a GPU, Pallas (Triton): a block's lanes run side by side, a thread each
   (and S slots of a lane in threads of their own in pass 1), the rule on
   lane vectors (`jlearn.scalarize`);
@@ -52,7 +54,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 from jlearn import scalarize as sc
-from jlearn.lwpr import engine, rule
+from jlearn.lwpr import engine, rule, slots
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.engine import LWPRState
 from jlearn.lwpr.rule import RFState
@@ -248,21 +250,16 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
 
             def visit(j, carry):
                 """Pass 1 for slots S j + s of every lane of the block."""
-                i1, w1, i2, w2, free, count = carry
+                v, count = carry
                 k = j * S + srow
                 valid = k < K  # the stores have slots up to a multiple of S
                 _, _, active, _, w = activation(k, None)
-                part = active & valid & (w > rule.W_UPDATE) & ok[None, :]  # rule.participates
-                w = jnp.where(valid, w, -jnp.inf)  # slots past max_rfs: never the top two
-                better = w > w1  # the first of equal maxima stays (argmax)
-                second = ~better & (w > w2)
-                i2 = jnp.where(better, i1, jnp.where(second, k, i2))
-                w2 = jnp.where(better, w1, jnp.where(second, w, w2))
-                i1 = jnp.where(better, k, i1)
-                w1 = jnp.where(better, w, w1)
-                free = jnp.where(valid & ~active & (free == K), k, free)
+                part = rule.participates(lay.blank._replace(active=active & valid), w)
+                part = part & ok[None, :]
+                # Slots past max_rfs: never the top two, never free.
+                v = slots.visit(v, k, jnp.where(valid, w, -jnp.inf), active | ~valid)
                 store(list_ref.at[base + count, lane2], k, mask=part)
-                return i1, w1, i2, w2, free, count + part.astype(jnp.int32)
+                return v, count + part.astype(jnp.int32)
 
             def listed(j, acc):
                 """Pass 2: step 3 in the j-th listed slot of each row's list;
@@ -282,39 +279,25 @@ def _kernel(cfg: LWPRConfig, dt_name: str, T: int, BM: int, S: int):
                         den + jnp.where(part, sc.lanes(dd[()], SB, dt), 0.0))
 
             zi = jnp.zeros(SB, jnp.int32)
-            ninf = jnp.full(SB, -jnp.inf, dt)
-            i1s, w1s, i2s, w2s, frees, count = jax.lax.fori_loop(
-                0, J, visit, (zi, ninf, zi, ninf, jnp.full(SB, K, jnp.int32), zi))
+            rows, count = jax.lax.fori_loop(0, J, visit, (slots.first(K, SB, dt), zi))
             zf = jnp.zeros(SB, dt)
             povfs, nums, dens = jax.lax.fori_loop(0, jnp.max(count), listed, (zi, zf, zf))
-            # The S rows' two most active merged, the smaller slot first among equals.
-            w1 = jnp.max(w1s, axis=0)
-            i1 = jnp.min(jnp.where(w1s == w1[None], i1s, K), axis=0)
-            star = i1s == i1[None]  # the row that holds i1: its second competes
-            wc = jnp.where(star, w2s, w1s)
-            ic = jnp.where(star, i2s, i1s)
-            w2 = jnp.max(wc, axis=0)
-            i2 = jnp.min(jnp.where(wc == w2[None], ic, K), axis=0)
-            w2 = jnp.maximum(w2, 0.0)
-            free = jnp.min(frees, axis=0)
+            v = slots.merge(rows, K)  # the S rows' visits
             povf = povf + jnp.sum(povfs, axis=0, dtype=jnp.int32)
 
-            # Step 4 (engine._update_sub): an RF in the first free slot, or a prune.
-            need = rule.needs_rf(cfg, w1) & ok
-            has_free = free < K
-            add = need & has_free
-            ovf = ovf + (need & ~has_free).astype(jnp.int32)
+            # Step 4: an RF in the first free slot, or a prune.
+            s4 = slots.step4(cfg, v, K, ok)
+            ovf = ovf + s4.overflow.astype(jnp.int32)
             xn1 = sc.elements((n,), lambda idx: xn_ref[idx[0], t, :])
             yn1 = sc.elements((), lambda idx: yn_ref[t, :])
-            near = slot_fields(lane, i1, None, ())
-            new = sc.call(*fns["new_rf"], near, sc.elements((), lambda idx: w1), xn1, yn1)
-            first = sc.call(*fns["prune_first"], near.D, slot_fields(lane, i2, None, ()).D)
+            near = slot_fields(lane, v.i1, None, ())
+            new = sc.call(*fns["new_rf"], near, sc.elements((), lambda idx: v.w1), xn1, yn1)
+            first = sc.call(*fns["prune_first"], near.D, slot_fields(lane, v.i2, None, ()).D)
             first = sc.lanes(first[()], BM, bool)
-            prune = ~need & rule.prunes(cfg, w2) & ok
-            victim = jnp.where(first, i1, i2)
-            store_fields(new, lane, jnp.minimum(free, K - 1), add)
-            store(act_ref.at[victim, lane], jnp.zeros((BM,), jnp.int32), mask=prune)
-            return (ovf, povf, pru + prune.astype(jnp.int32), jnp.sum(nums, axis=0),
+            victim = jnp.where(first, v.i1, v.i2)
+            store_fields(new, lane, jnp.minimum(v.free, K - 1), s4.add)
+            store(act_ref.at[victim, lane], jnp.zeros((BM,), jnp.int32), mask=s4.prune)
+            return (ovf, povf, pru + s4.prune.astype(jnp.int32), jnp.sum(nums, axis=0),
                     jnp.sum(dens, axis=0))
 
         zi = jnp.zeros((BM,), jnp.int32)

@@ -1,17 +1,20 @@
-"""The fused fit's CPU kernel: the rule written out as C++, run through XLA's FFI.
+"""The fused kernels on a CPU: the rule written out as C++, run through XLA's FFI.
 
 The design of the GPU kernel (`jlearn.lwpr.fused`) on one CPU thread: the
 rule's functions for one RF (`rule.activation`, `rule.participates`,
-`rule.learn`, `rule.new_rf`, `rule.prune_first`, `rule.needs_rf`,
-`rule.prunes`) are traced and written out element by element as C++
-statements (`jlearn.cgen`), and a loop written here runs them: for each lane
-(a (model, output) submodel) and sample, pass 1 visits every slot
+`rule.learn`, `rule.new_rf`, `rule.prune_first`, `rule.predicts`, the terms
+of `rule.predict` and `rule.jacobian` and their sums) and the bookkeeping of
+`slots` (`visit`, `step4`) are traced and written out element by element as
+C++ statements (`jlearn.cgen`), and a loop written here runs them: for each
+lane (a (model, output) submodel) and sample, pass 1 visits every slot
 (activation, the running two most active, the first free slot, the list of
 participating slots), pass 2 learns in the listed slots, then step 4 adds an
 RF in the first free slot or prunes, as `engine._update_sub` does. Lanes run
-one after another. The source is built once per config and float dtype and
-kept (`cgen.build`); XLA calls it as an FFI custom call (`jax.ffi.ffi_call`),
-inside jit, scan and vmap like any other operation.
+one after another. Handlers: `fit` (a stream), `update` (one raw sample per
+model, in place), `predict` and `jacobian`. The source is built once per
+config and float dtype and kept (`cgen.build`); XLA calls it as an FFI
+custom call (`jax.ffi.ffi_call`), inside jit, scan and vmap like any other
+operation.
 
 Stores: a lane's slots are rows of floats (the GPU kernel's `fused.Layout`),
 with `active` (slots,) and the int fields (slots, 2) beside them.
@@ -29,7 +32,7 @@ import numpy as np
 
 from jlearn import cgen
 from jlearn import scalarize as sc
-from jlearn.lwpr import fused, rule
+from jlearn.lwpr import fused, rule, slots
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.rule import RFState
 
@@ -56,7 +59,8 @@ void update_lane(const real* x, real y, real* fl, int32_t* act, int32_t* ints, i
   real w[K];
   real dx[K * N];
   int list[K];
-  int i1 = 0, i2 = 0, slot = K, count = 0;
+  int32_t i1 = 0, i2 = 0, slot = K;
+  int count = 0;
   real w1 = -std::numeric_limits<real>::infinity(), w2 = w1;
   for (int k = 0; k < K; ++k) {
     const real* row = fl + k * ROW;
@@ -65,15 +69,9 @@ void update_lane(const real* x, real y, real* fl, int32_t* act, int32_t* ints, i
     } else {
       activation_off(row, x, dx + k * N, w + k);
     }
-    const real wk = w[k];
-    if (wk > w1) {
-      i2 = i1; w2 = w1; i1 = k; w1 = wk;
-    } else if (wk > w2) {
-      i2 = k; w2 = wk;
-    }
-    if (!act[k] && slot == K) slot = k;
+    visit(k, w[k], act[k] != 0, &i1, &w1, &i2, &w2, &slot);
     bool part;
-    participates(act[k] != 0, wk, &part);
+    participates(act[k] != 0, w[k], &part);
     if (part) list[count++] = k;
   }
   real sn = 0, sd = 0;
@@ -88,16 +86,13 @@ void update_lane(const real* x, real y, real* fl, int32_t* act, int32_t* ints, i
   }
   *num = sn;
   *den = sd;
-  w2 = jl_max(w2, real(0));
-  bool need, prune;
-  decide(w1, w2, &need, &prune);
-  if (need) {
-    if (slot < K) {
-      new_rf(fl + i1 * ROW, ints + 2 * i1, act + i1, w1, x, y, fl + slot * ROW,
-             ints + 2 * slot, act + slot);
-    } else {
-      ++*ovf;
-    }
+  bool add, overflow, prune;
+  step4(w1, w2, slot, &add, &overflow, &prune);
+  if (add) {
+    new_rf(fl + i1 * ROW, ints + 2 * i1, act + i1, w1, x, y, fl + slot * ROW, ints + 2 * slot,
+           act + slot);
+  } else if (overflow) {
+    ++*ovf;
   } else if (prune) {
     bool first;
     prune_first(fl + i1 * ROW, fl + i2 * ROW, &first);
@@ -402,14 +397,29 @@ def _functions(cfg: LWPRConfig, dt_name: str) -> str:
     out.append(_function("learn(real* row, int32_t* ints, int32_t* act, real w, const real* dx, "
                          "const real* x, real y, int32_t* povf, real* num, real* den)", p))
 
-    # Step 4: whether to add or prune, the new RF, which of the two goes.
+    # Step 2's bookkeeping: the visit of one slot (`slots.visit`).
+    spec_i = jax.ShapeDtypeStruct((), np.int32)
+    names = slots.Visit._fields
+    specs = slots.Visit(spec_i, spec_f, spec_i, spec_f, spec_i)
     p = cgen.Program()
-    need, prune = sc.call(lambda w1, w2: (rule.needs_rf(cfg, w1), rule.prunes(cfg, w2)),
-                          (spec_f, spec_f), p.loads((), lambda _: "w1", dt),
-                          p.loads((), lambda _: "w2", dt))
-    p.store("need[0]", need[()], bool)
-    p.store("prune[0]", prune[()], bool)
-    out.append(_function("decide(real w1, real w2, bool* need, bool* prune)", p))
+    v = slots.Visit(*(p.loads((), lambda _, f=f: f"{f}[0]", s.dtype) for f, s in zip(names, specs)))
+    new_v = sc.call(slots.visit, (specs, spec_i, spec_f, spec_b), v,
+                    p.loads((), lambda _: "k", np.int32), p.loads((), lambda _: "w", dt),
+                    p.loads((), lambda _: "active", bool))
+    for f, e, sp in zip(names, new_v, specs):
+        p.store(f"{f}[0]", e[()], sp.dtype)
+    out.append(_function("visit(int32_t k, real w, bool active, int32_t* i1, real* w1, "
+                         "int32_t* i2, real* w2, int32_t* free)", p))
+
+    # Step 4: what it does (`slots.step4`; the sample is learned), the new RF,
+    # which of the two goes.
+    p = cgen.Program()
+    v = slots.Visit(*(p.loads((), lambda _, f=f: f, s.dtype) for f, s in zip(names, specs)))
+    s4 = sc.call(lambda v: slots.step4(cfg, v, cfg.max_rfs, True)[:3], (specs,), v)
+    for name, e in zip(("add", "overflow", "prune"), s4):
+        p.store(f"{name}[0]", e[()], bool)
+    out.append(_function("step4(real w1, real w2, int32_t free, bool* add, bool* overflow, "
+                         "bool* prune)", p))
 
     p = cgen.Program()
     near = _fields(p, lay, dt, "near", "near_ints", "near_act")

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jlearn.lwpr.config import LWPRConfig
+from jlearn.lwpr.small import HIGHEST, SMALL, diag, matvec, pick, rmax, rsum, unroll
 
 # Fixed constants of the reference library (doc, "Fixed constants").
 W_UPDATE = 0.001  # an RF takes part in an update only if w > this
@@ -128,53 +129,11 @@ def blank_rf(cfg: LWPRConfig, dt) -> RFState:
 
 
 
-SMALL = 8  # axes up to this size are reduced by unrolled adds
-# Products over larger axes in full float32 precision (a GPU's default is TF32).
-HIGHEST = jax.lax.Precision.HIGHEST
-
-
-def _rsum(x, axis=-1, keepdims=False):
-    """Sum over one axis. Small axes are summed by unrolled adds, which keeps
-    the work inside one elementwise fusion (a separate reduction kernel per
-    sum costs more than the arithmetic at these sizes)."""
-    n = x.shape[axis]
-    if n > SMALL:
-        return jnp.sum(x, axis=axis, keepdims=keepdims)
-    out = jax.lax.index_in_dim(x, 0, axis, keepdims=keepdims)
-    for i in range(1, n):
-        out = out + jax.lax.index_in_dim(x, i, axis, keepdims=keepdims)
-    return out
-
-
-def _rmax(x, axis=-1):
-    """Max over one axis, unrolled for small axes (see _rsum)."""
-    n = x.shape[axis]
-    if n > SMALL:
-        return jnp.max(x, axis=axis)
-    out = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
-    for i in range(1, n):
-        out = jnp.maximum(out, jax.lax.index_in_dim(x, i, axis, keepdims=False))
-    return out
-
-
-def _matvec(A, v):
-    """(K, N, N) @ (K, N) -> (K, N)."""
-    if A.shape[-1] > SMALL:
-        return jnp.einsum("kij,kj->ki", A, v, precision=HIGHEST)
-    return _rsum(A * v[:, None, :], axis=-1)
-
-
-def _diag(A):
-    """Diagonals (K, N) of (K, N, N) matrices, without a gather."""
-    eye = jnp.eye(A.shape[-1], dtype=bool)
-    return _rsum(jnp.where(eye, A, 0.0))
-
-
 def quad(cfg, D, dx):
     """q = dx^T D dx per RF (doc, update step 2)."""
     if cfg.diag_only:
-        return _rsum(D * dx * dx)
-    return _rsum(_matvec(D, dx) * dx)
+        return rsum(D * dx * dx)
+    return rsum(matvec(D, dx) * dx)
 
 
 def kernel(cfg, q):
@@ -214,10 +173,6 @@ def forget(x, omega):
     return x - omega * x
 
 
-def _unroll(R):
-    return True if R <= 8 else 1
-
-
 def _project(cfg, U, P, z, rmask):
     """Sequential PLS projection: s_r = U_r . z_r, z_{r+1} = z_r - P_r s_r.
 
@@ -227,7 +182,7 @@ def _project(cfg, U, P, z, rmask):
     if R <= SMALL:
         s, xres, zr = [], [], z
         for r in range(R):
-            sr = jnp.where(rmask[:, r], _rsum(U[:, r] * zr), 0.0)
+            sr = jnp.where(rmask[:, r], rsum(U[:, r] * zr), 0.0)
             s.append(sr)
             xres.append(zr)
             zr = zr - P[:, r] * sr[:, None]
@@ -240,21 +195,14 @@ def _project(cfg, U, P, z, rmask):
 
     _, (s, xres) = jax.lax.scan(
         step, z, (jnp.swapaxes(U, 0, 1), jnp.swapaxes(P, 0, 1), rmask.T),
-        unroll=_unroll(R),
+        unroll=unroll(R),
     )
     return s.T, jnp.swapaxes(xres, 0, 1)
 
 
-def _pick(a, idx):
-    """a[k, idx[k]] for a (K, R), by a one-hot sum (no gather)."""
-    R = a.shape[-1]
-    oh = jnp.arange(R)[None, :] == idx[:, None]
-    return _rsum(jnp.where(oh, a, 0.0))
-
-
 def n_eff(cfg, rf):
     """R' = R if n_data_R > 2N else R - 1 (doc, step 3b)."""
-    nd_R = _pick(rf.n_data, rf.n_reg - 1)
+    nd_R = pick(rf.n_data, rf.n_reg - 1)
     return jnp.where(nd_R > 2 * cfg.n_in, rf.n_reg, rf.n_reg - 1)
 
 
@@ -265,17 +213,6 @@ def activation(cfg, rf, xn):
     inactive slots."""
     dx = xn[None, :] - rf.c
     return dx, jnp.where(rf.active, kernel(cfg, quad(cfg, rf.D, dx)), 0.0)
-
-
-def top_two(w):
-    """(i1, w1, i2, w2): the most and second most active RFs (doc, step 2);
-    w2 >= 0."""
-    ks = jnp.arange(w.shape[0])
-    i1 = jnp.argmax(w)
-    w1 = w[i1]
-    w_rest = jnp.where(ks == i1, -1.0, w)
-    i2 = jnp.argmax(w_rest)
-    return i1, w1, i2, jnp.maximum(w_rest[i2], 0.0)
 
 
 def participates(rf, w):
@@ -343,15 +280,15 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
     derivok = rmask & (rf.n_data * om0 > 0.1)
     ok0 = derivok[:, 0]
     Ps = jnp.where(derivok, s / SSs2, 0.0)
-    h_lev = w * _rsum(Ps * s)
+    h_lev = w * rsum(Ps * s)
     W = sum_w[:, 0]
-    nd_R = _pick(rf.n_data, nR - 1)
+    nd_R = pick(rf.n_data, nR - 1)
     e_idx = jnp.where((nR > 1) & (nd_R <= 2 * n), nR - 2, nR - 1)
-    E = _pick(sum_e_cv2, e_idx)
+    E = pick(sum_e_cv2, e_idx)
     T = jnp.minimum(1.0, (sum_e2 / (E + 1e-10)) ** 4)
     Pse = e[:, None] * Ps
     ecs2 = e_cv_star * e_cv_star
-    dJ1dw = (-E / W + ecs2 - _rsum(2.0 * Pse * rf.H + 2.0 * Ps * Ps * rf.rr)) / W
+    dJ1dw = (-E / W + ecs2 - rsum(2.0 * Pse * rf.H + 2.0 * Ps * Ps * rf.rr)) / W
     dwdq, d2wdq2 = kernel_derivs(cfg, w)
     M, D = rf.M, rf.D
     wW = w / W
@@ -363,12 +300,12 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
         tri = None
     else:
         tri = jnp.triu(jnp.ones((n, n), dtype=bool))
-        Mdx = _matvec(M, dx)
+        Mdx = matvec(M, dx)
         dqdM = jnp.where(tri, 2.0 * Mdx[:, :, None] * dx[:, None, :], 0.0)
         if n > SMALL:
             MD = jnp.einsum("kni,kim->knm", M, D, precision=HIGHEST)
         else:
-            MD = _rsum(M[:, :, :, None] * D[:, None, :, :], axis=2)
+            MD = rsum(M[:, :, :, None] * D[:, None, :, :], axis=2)
         dJ2dM = 4.0 * g * MD
         ex = lambda a: a[:, None, None]  # noqa: E731
     dwdM = ex(dwdq) * dqdM
@@ -376,19 +313,19 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
     alpha, b, hm = rf.alpha, rf.b, rf.h
     Tx = ex(T)
     if cfg.meta:
-        sPse = _rsum(s * Pse, keepdims=True)
+        sPse = rsum(s * Pse, keepdims=True)
         d2J1dw2 = (
             2.0 * (e * e * h_lev / w - ecs2 / W)
             + E / (W * W)
-            + _rsum(4.0 * (Pse / W[:, None] + Ps * sPse) * rf.H)
+            + rsum(4.0 * (Pse / W[:, None] + Ps * sPse) * rf.H)
         ) / W
         if cfg.diag_only:
             d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * dx2
             d2J2dM2 = 4.0 * g * (D + 2.0 * M * M)
         else:
             d2wdM2 = ex(d2wdq2) * dqdM * dqdM + 2.0 * ex(dwdq) * (dx * dx)[:, None, :]
-            Dmm = _diag(D)
-            rowsq = _rsum(jnp.where(tri, M * M, 0.0))
+            Dmm = diag(D)
+            rowsq = rsum(jnp.where(tri, M * M, 0.0))
             d2J2dM2 = 4.0 * g * (Dmm[:, None, :] + rowsq[:, :, None] + M * M)
         d2JdM2 = ex(wW) * d2J2dM2 + d2wdM2 * ex(dJ1dw) + dwdM * dwdM * ex(d2J1dw2)
         aux = jnp.clip(cfg.meta_rate * Tx * dJdM * hm, -0.1, 0.1)
@@ -397,11 +334,11 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
         hm = hm * jnp.maximum(0.0, 1.0 - alpha * d2JdM2 * Tx) - alpha * Tx * dJdM
     dM = alpha * Tx * dJdM
     if cfg.diag_only:
-        maxM = _rmax(jnp.abs(M))
+        maxM = rmax(jnp.abs(M))
         big = dM > 0.1 * ex(maxM)
         upd = ~big
     else:
-        maxM = _rmax(_rmax(jnp.abs(jnp.where(tri, M, 0.0))))
+        maxM = rmax(rmax(jnp.abs(jnp.where(tri, M, 0.0))))
         big = (dM > 0.1 * ex(maxM)) & tri
         upd = (~big) & tri
         # Entries below the diagonal are not parameters: keep them as they were.
@@ -416,7 +353,7 @@ def metric_update(cfg, rf, w, dx, s, SSs2, sum_w, sum_e_cv2, sum_e2, e, e_cv_sta
         if n > SMALL:
             D = jnp.einsum("kin,kim->knm", M, M, precision=HIGHEST)
         else:
-            D = _rsum(M[:, :, :, None] * M[:, :, None, :], axis=1)
+            D = rsum(M[:, :, :, None] * M[:, :, None, :], axis=1)
     one_h = 1.0 - h_lev
     H = jnp.where(derivok, forget(rf.H, rf.omega) + (w / one_h * e_cv_star * T)[:, None] * s,
                   rf.H)
@@ -469,7 +406,7 @@ def learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, kee
     sum_w = jnp.where(rmask, forget(rf.sum_w, om) + wc, rf.sum_w)
     # lambda_slow = 0.9 + 0.1 lambda = 1 - 0.1 omega
     SXY = forget(rf.SXresYres, 0.1 * om3) + (wc * ytar)[..., None] * xres
-    nrm2 = _rsum(SXY * SXY)
+    nrm2 = rsum(SXY * SXY)
     okn = nrm2 > 1e-24
     U = jnp.where(okn[..., None], SXY * jax.lax.rsqrt(jnp.where(okn, nrm2, 1.0))[..., None],
                   rf.U)
@@ -486,13 +423,13 @@ def learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, kee
     SSs2 = jnp.where(rmask, SSs2, rf.SSs2)
     SSYres = jnp.where(rmask, SSYres, rf.SSYres)
     beta = jnp.where(rmask, beta, rf.beta)
-    om_R = _pick(om, rf.n_reg - 1)
-    SSp = forget(rf.SSp, om_R) + _rsum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0))
+    om_R = pick(om, rf.n_reg - 1)
+    SSp = forget(rf.SSp, om_R) + rsum(jnp.where(rmask, wc * wc * s_old * s_old / SSs2, 0.0))
     s_new, _ = _project(cfg, U, P, z, rmask)
     neff = n_eff(cfg, rf)  # uses the old n_data (before step f)
-    yhat = _rsum(jnp.where(rs[None, :] < neff[:, None], beta * s_new, 0.0))
+    yhat = rsum(jnp.where(rs[None, :] < neff[:, None], beta * s_new, 0.0))
     e = t - yhat
-    e_cv_star = jnp.where(neff > 0, _pick(e_cv, neff - 1), t)
+    e_cv_star = jnp.where(neff > 0, pick(e_cv, neff - 1), t)
     err_ok = rf.n_data[:, 0] * om[:, 0] > 0.1
     sum_e2 = jnp.where(err_ok, forget(rf.sum_e2, om_R) + w * e * e, rf.sum_e2)
     sum_e_cv2 = jnp.where(err_ok[:, None] & rmask, forget(rf.sum_e_cv2, om) + wc * e_cv * e_cv,
@@ -521,9 +458,9 @@ def learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, kee
     # Step 3e: projection adding (only if R < N; capped by max_proj).
     nR = rf.n_reg
     mse = sum_e_cv2 / sum_w + 1e-10
-    mse_R = _pick(mse, nR - 1)
-    mse_R1 = _pick(mse, jnp.maximum(nR - 2, 0))
-    nd_R = _pick(rf.n_data, nR - 1)
+    mse_R = pick(mse, nR - 1)
+    mse_R1 = pick(mse, jnp.maximum(nR - 2, 0))
+    nd_R = pick(rf.n_data, nR - 1)
     want = (
         part & (nR < n) & (nR >= 2)
         & (mse_R < cfg.add_threshold * mse_R1)
@@ -575,11 +512,6 @@ def learn(cfg: LWPRConfig, rf: RFState, blank: RFState, w, part, dx, xn, yn, kee
     return new, num, den, proj_overflow
 
 
-# Packed slots: every float field of a slot in one row, the int/bool fields in
-# another, so that gathering, scattering or carrying the slots is one array
-# operation instead of one per field.
-
-
 def _local(cfg, rf, xn, w, mask):
     """Per-RF local predictions (doc, "Prediction"): s, the projections of
     xn - x0 with U, P, R' (neff) and its column mask, and yhat_k."""
@@ -589,7 +521,7 @@ def _local(cfg, rf, xn, w, mask):
     s, _ = _project(cfg, rf.U, rf.P, xn[None, :] - rf.x0, rmask)
     neff = n_eff(cfg, rf)
     emask = rs[None, :] < neff[:, None]
-    yloc = rf.beta0 + _rsum(jnp.where(emask, rf.beta * s, 0.0))
+    yloc = rf.beta0 + rsum(jnp.where(emask, rf.beta * s, 0.0))
     return s, neff, emask, yloc
 
 
@@ -599,8 +531,8 @@ def predict_terms(cfg, rf, xn, w, mask):
     their sums over the RFs."""
     s, neff, emask, yloc = _local(cfg, rf, xn, w, mask)
     idx = jnp.maximum(neff - 1, 0)
-    lev = _rsum(jnp.where(emask, s * s / rf.SSs2, 0.0))
-    sig2 = _pick(rf.sum_e_cv2, idx) / (_pick(rf.sum_w, idx) - rf.SSp) * (1.0 + w * lev)
+    lev = rsum(jnp.where(emask, s * s / rf.SSs2, 0.0))
+    sig2 = pick(rf.sum_e_cv2, idx) / (pick(rf.sum_w, idx) - rf.SSp) * (1.0 + w * lev)
     return (jnp.where(mask, w, 0.0), jnp.where(mask, w * yloc, 0.0),
             jnp.where(mask, w * sig2, 0.0), jnp.where(mask, w * yloc * yloc, 0.0))
 
@@ -629,13 +561,13 @@ def slope(cfg, rf, emask):
 
     def step(g, inp):
         u, p, bt = inp
-        a = bt - _rsum(p * g)
+        a = bt - rsum(p * g)
         return g + a[:, None] * u, None
 
     g0 = jnp.zeros(rf.c.shape, rf.c.dtype)
     g, _ = jax.lax.scan(
         step, g0, (jnp.swapaxes(rf.U, 0, 1), jnp.swapaxes(rf.P, 0, 1), beta.T),
-        reverse=True, unroll=_unroll(rf.U.shape[-2]))
+        reverse=True, unroll=unroll(rf.U.shape[-2]))
     return g
 
 
@@ -646,7 +578,7 @@ def jacobian_terms(cfg, rf, xn, dx, w, mask):
     s, neff, emask, yloc = _local(cfg, rf, xn, w, mask)
     wm = jnp.where(mask, w, 0.0)
     dwdq, _ = kernel_derivs(cfg, w)
-    Ddx = rf.D * dx if cfg.diag_only else _matvec(rf.D, dx)
+    Ddx = rf.D * dx if cfg.diag_only else matvec(rf.D, dx)
     dwdx = jnp.where(mask[:, None], 2.0 * dwdq[:, None] * Ddx, 0.0)
     slope_k = slope(cfg, rf, emask)
     num = (jnp.where(mask, yloc, 0.0)[:, None] * dwdx

@@ -50,6 +50,11 @@ def cpu(*args):
     return pytest.param(*args, marks=ON_CPU)
 
 
+def gpu(*args):
+    return pytest.param(*args, marks=pytest.mark.skipif(
+        jax.default_backend() != "gpu", reason="the compiled Pallas kernel is a GPU's"))
+
+
 def _stream(kind, rng, n):
     if kind == "map3":
         X, Y = ds.map_2d_3d(rng, n)
@@ -239,6 +244,10 @@ def test_compiled_kernel_equals_fit_in_float32(kind, kw, max_rfs):
 # --------------------------------------------------------------------------
 
 
+def _block(kernel):
+    return 32 if kernel == "gpu" else 4  # a warp of threads on a GPU
+
+
 def _scan_update(cfg, kernel):
     """jit(lax.scan of one update per sample): lwpr.update (kernel "xla") or
     fused.update on a KState; returns (state, y_preds)."""
@@ -246,8 +255,8 @@ def _scan_update(cfg, kernel):
         return jax.jit(lambda s, X, Y: jax.lax.scan(
             lambda s, xy: lwpr.update(cfg, s, *xy), s, (X, Y)))
     return jax.jit(lambda s, X, Y: jax.lax.scan(
-        lambda s, xy: fused.update(cfg, s, *xy, block=4, interpret=kernel == "interpret"),
-        s, (X, Y)))
+        lambda s, xy: fused.update(cfg, s, *xy, block=_block(kernel),
+                                   interpret=kernel == "interpret"), s, (X, Y)))
 
 
 def test_kstate_round_trip_is_exact():
@@ -266,6 +275,8 @@ def test_kstate_round_trip_is_exact():
     cpu("proj", PROJ, 800, 8, "cpu"),
     ("map3", MAP3, 60, 8, "interpret"),
     slow("cross", PRUNE, 300, 24, "interpret"),
+    gpu("cross", PRUNE, 300, 24, "gpu"),
+    gpu("map3", MAP3, 300, 16, "gpu"),
 ])
 def test_update_in_scan_equals_update(kind, kw, n, max_rfs, kernel):
     """fused.update once per sample inside lax.scan, from an empty model and
@@ -286,11 +297,11 @@ def test_update_in_scan_equals_update(kind, kw, n, max_rfs, kernel):
         np.testing.assert_allclose(np.asarray(y_got), np.asarray(y_want), rtol=1e-10,
                                    atol=1e-12)
     assert float(jnp.max(jnp.abs(y_want))) > 0  # trustworthy RFs predicted
-    if kw is PRUNE and kernel == "cpu":
+    if kw is PRUNE and kernel in ("cpu", "gpu"):
         assert int(want.n_pruned[0]) > 0
 
 
-@pytest.mark.parametrize("kernel", [cpu("cpu"), slow("interpret")])
+@pytest.mark.parametrize("kernel", [cpu("cpu"), slow("interpret"), gpu("gpu")])
 def test_update_vmap_equals_separate_updates(kernel):
     """Four models, each its own stream, one vmapped update per sample (one
     kernel call for the batch) in lax.scan, and nested vmap: each model's own
@@ -299,7 +310,7 @@ def test_update_vmap_equals_separate_updates(kernel):
     ks0 = jax.vmap(lambda s: fused.to_kstate(cfg, s))(st0)
 
     def run(ks, X, Y):  # X (4, T, n): a sample of every model per step
-        step = jax.vmap(lambda s, x, y: fused.update(cfg, s, x, y, block=4,
+        step = jax.vmap(lambda s, x, y: fused.update(cfg, s, x, y, block=_block(kernel),
                                                      interpret=kernel == "interpret"))
         return jax.lax.scan(lambda s, xy: step(s, *xy), ks,
                             (jnp.swapaxes(X, 0, 1), jnp.swapaxes(Y, 0, 1)))
@@ -311,7 +322,7 @@ def test_update_vmap_equals_separate_updates(kernel):
                                rtol=1e-10, atol=1e-12)
     split = lambda a: a.reshape((2, 2) + a.shape[1:])  # noqa: E731
     nested = jax.jit(jax.vmap(jax.vmap(lambda s, x, y: fused.update(
-        cfg, s, x, y, block=4, interpret=kernel == "interpret")[0])))(
+        cfg, s, x, y, block=_block(kernel), interpret=kernel == "interpret")[0])))(
         *jax.tree_util.tree_map(split, (ks0, X[:, 0], Y[:, 0])))
     one = jax.vmap(lambda s, x, y: lwpr.update(cfg, s, x, y)[0])(st0, X[:, 0], Y[:, 0])
     assert_same_state(jax.vmap(lambda k: fused.from_kstate(cfg, k))(

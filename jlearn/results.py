@@ -254,6 +254,34 @@ def check_drive(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> 
             a = arrays[f"{ph}/{f}"]
             if a.size and a.min() < 0:
                 bad.append(f"{ph}/{f} has negative values")
+        bad += check_drive_frames({f: arrays[f"{ph}/{f}"] for f in DRIVE_FIELDS}, f"{ph}/")
+    return bad
+
+
+def check_drive_frames(rec: Mapping[str, np.ndarray], prefix: str = "") -> List[str]:
+    """What the driving scenario makes true of one phase's frames (jlearn.drive.scenario
+    step): dtype kinds, finite poses and commands, the executed command the learner's
+    prediction on autonomous frames and the teacher's on the others, training only on
+    frames the teacher drove, the prediction clipped to [-1, 1], pred_valid exactly a
+    confidence below 1e19."""
+    bad = [prefix + p for p in check_kinds(
+        rec, ints=("corners", "mode", "n_rfs"), bools=("released", "ready", "pred_valid",
+                                                          "trained"),
+        floats=("x", "y", "yaw", "cross_track", "progress", "u_teacher", "u_pred", "u_exec"))]
+    if bad:
+        return bad
+    auto = rec["mode"] == DRIVE_MODES[1]
+    want = np.where(auto, rec["u_pred"], rec["u_teacher"])
+    if not np.array_equal(rec["u_exec"], want):
+        bad.append(f"{prefix}u_exec is not the prediction on autonomous frames and the "
+                   "teacher's command on the others")
+    if np.any(rec["trained"] & auto):
+        bad.append(f"{prefix}trained on autonomous frames")
+    if np.any(np.abs(rec["u_pred"]) > 1):
+        bad.append(f"{prefix}u_pred outside [-1, 1]")
+    conf = rec["conf"]
+    if not np.array_equal(rec["pred_valid"], conf < np.asarray(1e19, conf.dtype)):
+        bad.append(f"{prefix}pred_valid is not conf < 1e19")
     return bad
 
 

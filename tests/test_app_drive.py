@@ -129,7 +129,11 @@ def _fake_records(cfg, seeds):
     recs = {}
     for ph, n in frames.items():
         rec = {f: np.zeros((seeds, n)) for f in results.DRIVE_FIELDS}
-        rec["mode"] = np.zeros((seeds, n), np.int32)
+        for f in ("mode", "corners", "n_rfs"):
+            rec[f] = np.zeros((seeds, n), np.int32)
+        for f in ("released", "ready", "trained"):
+            rec[f] = np.zeros((seeds, n), bool)
+        rec["pred_valid"] = np.ones((seeds, n), bool)  # conf 0 < 1e19
         rec["progress"] = np.tile(np.linspace(0, 1, n), (seeds, 1))
         recs[ph] = rec
     return recs, frames

@@ -171,3 +171,35 @@ def test_resume_reruns_a_job_whose_numbers_were_changed(job, capsys):
     results.save(path, _unreached_short(arrays), meta)
     assert not app.finished(path, sig, EXPECT, "naive")
     assert "redoing the job" in capsys.readouterr().out
+
+
+def drive_frames(n=12):
+    """One phase's frames as the scenario makes them: the teacher drives the first half,
+    the learner the rest."""
+    rng = np.random.default_rng(0)
+    mode = np.where(np.arange(n) < n // 2, 0, 1).astype(np.int32)[None]
+    u_t, u_p = rng.uniform(-1, 1, (1, n)), rng.uniform(-1, 1, (1, n))
+    conf = np.where(mode == 1, 0.1, 1e20).astype(np.float32)
+    f = lambda v: np.asarray(v, np.float32)  # noqa: E731
+    return {"x": f(rng.random((1, n))), "y": f(rng.random((1, n))), "yaw": f(np.zeros((1, n))),
+            "cross_track": f(np.zeros((1, n))), "progress": f(np.linspace(0, 1, n)[None]),
+            "corners": np.zeros((1, n), np.int32), "mode": mode, "released": mode == 1,
+            "ready": mode == 1, "u_teacher": f(u_t), "u_pred": f(u_p), "conf": conf,
+            "pred_valid": conf < np.float32(1e19), "u_exec": f(np.where(mode == 1, u_p, u_t)),
+            "trained": mode == 0, "w_max": f(np.ones((1, n))), "n_rfs": np.ones((1, n), np.int32)}
+
+
+@pytest.mark.parametrize("field, change, message", [
+    ("u_exec", lambda a: a + np.float32(0.01), "u_exec is not the prediction on autonomous"),
+    ("trained", lambda a: np.ones_like(a), "trained on autonomous frames"),
+    ("u_pred", lambda a: a * 3, "u_pred outside [-1, 1]"),
+    ("pred_valid", lambda a: ~a, "pred_valid is not conf < 1e19"),
+    ("mode", lambda a: a.astype(float), "mode has dtype float64, not an integer"),
+    ("x", lambda a: np.where(a > 0.5, np.nan, a), "x has non-finite values"),
+])
+def test_a_driving_phase_is_checked_frame_by_frame(field, change, message):
+    rec = drive_frames()
+    assert results.check_drive_frames(rec) == []
+    rec[field] = change(rec[field])
+    assert any(message in p for p in results.check_drive_frames(rec, "demo/")), \
+        results.check_drive_frames(rec, "demo/")

@@ -93,8 +93,8 @@ class MLPConfig:
 
         def pos_int(field):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                bad(field, "must be an int >= 1")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v < 2**31:
+                bad(field, "must be an int in [1, 2**31) (sizes and counts are int32)")
             object.__setattr__(self, field, int(v))
 
         for f in ("n_in", "n_out", "steps_per_sample", "window", "batch", "ensemble"):
@@ -106,8 +106,9 @@ class MLPConfig:
             h = tuple(h)
         except TypeError:
             bad("hidden", "must be a sequence of ints >= 1")
-        if any(isinstance(w, bool) or not isinstance(w, (int, np.integer)) or w < 1 for w in h):
-            bad("hidden", "must be a sequence of ints >= 1")
+        if any(isinstance(w, bool) or not isinstance(w, (int, np.integer)) or not 1 <= w < 2**31
+               for w in h):
+            bad("hidden", "must be a sequence of ints in [1, 2**31)")
         object.__setattr__(self, "hidden", tuple(int(w) for w in h))
         if self.activation not in ACTIVATIONS:
             bad("activation", f"must be one of {tuple(ACTIVATIONS)}")

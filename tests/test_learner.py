@@ -335,6 +335,8 @@ def test_mlp_learns_a_2d_to_3d_map_online():
     ("ensemble", True, "MLPConfig.ensemble=True"), ("radius", 0.0, "MLPConfig.radius=0.0"),
     ("norm_in", (1.0, 2.0, 3.0), r"MLPConfig.norm_in=\(1.0, 2.0, 3.0\)"), ("norm_out", -1.0, "MLPConfig.norm_out=-1.0"),
     ("seed", -1, "MLPConfig.seed=-1"),
+    ("window", 2**31, r"MLPConfig.window=2147483648: must be an int in \[1, 2\*\*31\)"),
+    ("hidden", (8, 2**31), r"MLPConfig.hidden=\(8, 2147483648\)"),
 ])
 def test_mlp_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):

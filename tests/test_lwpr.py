@@ -522,6 +522,8 @@ BAD = [
     (dict(n_in=2, penalty=-1.0), "penalty"),
     (dict(n_in=2, add_threshold=0.0), "add_threshold"),
     (dict(n_in=2, w_gen=float("nan")), "w_gen"),
+    (dict(n_in=2, max_rfs=2**31), "max_rfs"),
+    (dict(n_in=2**31), "n_in"),
 ]
 
 
@@ -887,6 +889,17 @@ def test_load_names_the_disagreeing_field(tmp_path):
     _rewrite(good, path, **{"rfs.n_reg": np.zeros((1, 4), np.float64)})
     with pytest.raises(ValueError, match=r"rfs\.n_reg has dtype float64"):
         lwpr.load(path)
+    for arr, value, pattern in (("rfs.c", np.nan, r"rfs\.c has non-finite values"),
+                                ("rfs.D", np.inf, r"rfs\.D has non-finite values"),
+                                ("n_updates", -5, r"n_updates has negative values \(min -5\)"),
+                                ("rfs.n_reg", 99, r"rfs\.n_reg exceeds max_proj")):
+        with np.load(good) as z:
+            a = z[arr].copy()
+        a.flat[0] = value
+        path = tmp_path / "values.npz"
+        _rewrite(good, path, **{arr: a})
+        with pytest.raises(ValueError, match=pattern):
+            lwpr.load(path)
     old = tmp_path / "old.npz"
     _rewrite(good, old, __config__=np.asarray(json.dumps(dict(d, learn_chunk=0,
                                                               batch_pool="auto"))))

@@ -73,8 +73,8 @@ class LWPRConfig:
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 bad(f, v, "must be an int")
-            if v < 1:
-                bad(f, v, "must be >= 1")
+            if not 1 <= v <= 2**31 - 1:
+                bad(f, v, "must lie in [1, 2**31 - 1] (sizes and indices are int32)")
             object.__setattr__(self, f, int(v))
         n = self.n_in
         for f in ("diag_only", "update_D", "meta"):

@@ -104,6 +104,14 @@ def load(path):
         if z[k].dtype.kind != kind:
             raise ValueError(f"{path}: array {k} has dtype {z[k].dtype}, expected "
                              f"{dict(b='bool', i='an int', f='a float')[kind]} dtype")
+    for k in names:  # a model never holds these: update skips what would make them
+        a = z[k]
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise ValueError(f"{path}: array {k} has non-finite values")
+        if a.dtype.kind == "i" and a.size and a.min() < 0:
+            raise ValueError(f"{path}: array {k} has negative values (min {a.min()})")
+    if np.any(z["rfs.n_reg"] > cfg.n_proj):
+        raise ValueError(f"{path}: array rfs.n_reg exceeds max_proj={cfg.n_proj}")
     rfs = RFState(**{k: jnp.asarray(z[f"rfs.{k}"]) for k in RFState._fields})
     rest = {k: jnp.asarray(z[k]) for k in LWPRState._fields[1:-1]}
     return cfg, LWPRState(rfs=rfs, **rest, config=cfg)

@@ -5,7 +5,8 @@
 # Each part has its own time limit (seconds, LIMIT_<PART> overrides it) so that one slow part
 # cannot starve the rest; a part cut by its limit says so in the log and its table. Every table
 # gets the commit (git, else $JLEARN_COMMIT) and the device it ran on.
-#   tests   the default suite's GPU-only tests (the compiled fused kernel, Triton)
+#   tests   the default suite's GPU-only tests (the compiled Pallas kernels: fit in float32, the
+#           per-sample update)
 #   lwpr    benchmarks/lwpr_throughput.py parts b, f at 8192 and 32768 models
 #   drive   benchmarks/drive_frame.py at 1, 64 and 1024 drawn worlds (PCA 32)
 #   reach   benchmarks/reach_sweep.py: 10000 runs per cell of lm, naive, integrated
@@ -61,7 +62,7 @@ app_time() {
 for p in $parts; do case $p in
   tests)
     run "$(lim tests 150)" $py -m pytest -q -p no:xdist -p no:cacheprovider \
-      tests/test_lwpr_fused.py -k compiled_kernel 2>&1 | tail -5 ;;
+      tests/test_lwpr_fused.py -k "compiled_kernel or gpu" -rs 2>&1 | tail -8 ;;
   lwpr)
     run "$(lim lwpr 150)" $py benchmarks/lwpr_throughput.py --old none --parts b,f \
       --batches 8192,32768 --steps 1000 --rounds 1 --out "$out"

@@ -26,6 +26,9 @@ from scipy import stats as st
 
 LAST_N = 100  # the chapter's "last 100 evaluation points"
 N_BOOT = 10000  # bootstrap resamples of every CI
+# The most resamples a CI takes: beyond, the Monte-Carlo error of a 95 % bound is below 1e-3
+# of the CI's width while the time grows without bound (2^32 resamples ran for hours).
+MAX_BOOT = 10**7
 BOOT_BATCH = 1 << 24  # resampled values held at once by a bootstrap
 
 
@@ -51,6 +54,14 @@ def cluster_totals(moves: np.ndarray, cluster: np.ndarray,
 def quartiles(x: np.ndarray) -> np.ndarray:
     """(min, Q1, median, Q3, max) of all values of x (linear interpolation)."""
     return np.percentile(np.asarray(x, dtype=float).reshape(-1), [0, 25, 50, 75, 100])
+
+
+def check_n_boot(n_boot) -> None:
+    """ValueError unless n_boot is a number of resamples in [1, MAX_BOOT]."""
+    if int(n_boot) < 1:
+        raise ValueError(f"n_boot must be >= 1, got {n_boot!r}")
+    if int(n_boot) > MAX_BOOT:
+        raise ValueError(f"n_boot must be at most {MAX_BOOT} (MAX_BOOT), got {n_boot!r}")
 
 
 def bootstrap_ci(x: np.ndarray, n_boot: int = N_BOOT, level: float = 0.95,
@@ -101,8 +112,7 @@ def summarize(moves: np.ndarray, reached: np.ndarray, cluster: np.ndarray,
               n_rfs: Optional[np.ndarray] = None, last_n: int = LAST_N, n_boot: int = N_BOOT,
               seed: int = 0, max_moves: Optional[int] = None) -> Dict[str, object]:
     """Every per-cell number of the report. moves, reached, n_rfs: (R, T); cluster: (T,)."""
-    if int(n_boot) < 1:
-        raise ValueError(f"n_boot must be >= 1, got {n_boot!r}")
+    check_n_boot(n_boot)
     moves = np.asarray(moves, dtype=float)
     reached = np.asarray(reached, dtype=bool)
     r, t = moves.shape
@@ -156,8 +166,7 @@ def compare(a_last: np.ndarray, b_last: np.ndarray, a_ids: Optional[Sequence[int
     all runs in order when ids are None); paired_ci_*: percentile bootstrap 95% CI of the
     mean per-seed difference.
     """
-    if int(n_boot) < 1:
-        raise ValueError(f"n_boot must be >= 1, got {n_boot!r}")
+    check_n_boot(n_boot)
     a_last, b_last = np.asarray(a_last, float), np.asarray(b_last, float)
     out = {"diff": float(a_last.mean() - b_last.mean())}
     if a_last.size > 1 and b_last.size > 1 and (a_last.std() > 0 or b_last.std() > 0):

@@ -146,3 +146,15 @@ def test_a_job_folder_name_too_long_for_the_file_system_is_named(tmp_path):
     assert msg.startswith("the job folder name 'experiment.tol=0.1,") and "380 bytes" in msg
     assert "set hydra.run.dir to a shorter name" in msg
     assert paths.folder_name_problem([str(tmp_path / "short")], "hydra.run.dir") is None
+
+
+def test_bootstrap_resamples_are_bounded_everywhere(capsys):
+    from jlearn import report, stats
+
+    with pytest.raises(app.ConfigError, match=r"report.n_boot must be in \[1, 10000000\]"):
+        _check(["report.n_boot=20000000"])
+    with pytest.raises(ValueError, match="n_boot must be at most 10000000"):
+        stats.bootstrap_ci([1.0, 2.0, 3.0], n_boot=2**32)
+    with pytest.raises(SystemExit):
+        report.main(["nowhere", "--n-boot", "4294967296"])
+    assert "--n-boot must be at most 10000000, got 4294967296" in capsys.readouterr().err

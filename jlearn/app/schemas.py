@@ -105,7 +105,8 @@ class ReportConf:
 
     def __post_init__(self):
         _check(self.last_n >= 1, "report.last_n", self.last_n, ">= 1")
-        _check(self.n_boot >= 1, "report.n_boot", self.n_boot, ">= 1")
+        _check(1 <= self.n_boot <= stats.MAX_BOOT, "report.n_boot", self.n_boot,
+               f"in [1, {stats.MAX_BOOT}] (stats.MAX_BOOT)")
 
 
 @dataclass

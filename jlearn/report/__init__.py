@@ -797,7 +797,7 @@ def write_atomically(out_dir: str, write, sources: Sequence[str]) -> Dict[str, s
     return {n: os.path.join(out_dir, n) for n in names}
 
 
-def _positive(name: str):
+def _positive(name: str, most: int | None = None):
     def parse(v: str) -> int:
         try:
             x = int(v)
@@ -805,6 +805,8 @@ def _positive(name: str):
             raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v!r}")
         if x < 1:
             raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {x}")
+        if most is not None and x > most:
+            raise argparse.ArgumentTypeError(f"{name} must be at most {most}, got {x}")
         return x
 
     return parse
@@ -820,7 +822,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          "outputs/reports/<first path, less a leading results/ or outputs/>")
     ap.add_argument("--last-n", type=_positive("--last-n"), default=stats.LAST_N,
                     help="targets at the end of each run that the summaries use (>= 1)")
-    ap.add_argument("--n-boot", type=_positive("--n-boot"), default=stats.N_BOOT,
+    ap.add_argument("--n-boot", type=_positive("--n-boot", stats.MAX_BOOT), default=stats.N_BOOT,
                     help="bootstrap resamples (>= 1)")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--summarize", action="store_true",

@@ -69,6 +69,7 @@ def bootstrap_ci(x: np.ndarray, n_boot: int = N_BOOT, level: float = 0.95,
     """Percentile bootstrap CI of the mean of the 1-D sample x (scipy.stats.bootstrap); the
     resamples are drawn in batches of at most BOOT_BATCH values, so that memory does not grow
     with n_boot."""
+    check_n_boot(n_boot)
     x = np.asarray(x, dtype=float).reshape(-1)
     if x.size < 2 or np.all(x == x[0]):
         m = x.mean() if x.size else np.nan

@@ -21,6 +21,7 @@ serialized runs through jax.jit.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import functools
 import hashlib
@@ -83,14 +84,33 @@ def _ffi_ready() -> bool:
         return False
 
 
+_FRESH = threading.Lock()
+
+
+@contextlib.contextmanager
+def _fresh_compile(jax_config, cache):
+    """jax's cache off for this thread, and its once-per-process decision whether to use
+    the cache (compilation_cache.is_cache_used, memoized) taken again inside and after:
+    with the flag alone, a process that had compiled anything before still read from it."""
+    with _FRESH, jax_config.enable_compilation_cache(False):
+        cache.reset_cache()
+        try:
+            yield
+        finally:
+            cache.reset_cache()
+
+
 def _without_jax_cache():
-    """A context (this thread) in which jax compiles afresh, not from its persistent cache:
-    an XLA:CPU executable that jax read from its cache serializes without the code of some
-    of its kernels (a process that loads it fails with 'Function ... not found')."""
+    """A context in which jax compiles afresh, not from its persistent cache: an XLA:CPU
+    executable that jax read from its cache serializes without the code of some of its
+    kernels (a process that loads it fails with 'Function ... not found')."""
     try:
+        from jax._src import compilation_cache
         from jax._src import config as jax_config
 
-        return jax_config.enable_compilation_cache(False)
+        if not callable(getattr(compilation_cache, "reset_cache", None)):
+            return None
+        return _fresh_compile(jax_config, compilation_cache)
     except Exception:
         return None
 

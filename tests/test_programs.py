@@ -180,3 +180,23 @@ def test_a_changed_or_swapped_program_file_is_compiled_again(kept):
     TRACES.clear()
     f(Cfg(scale=3.0), a, b)  # the file written again loads
     assert TRACES == []
+
+
+@pytest.mark.slow  # three reaching jobs (about a minute each on 2 busy cores)
+def test_a_program_kept_where_jax_cache_holds_it_loads_in_a_new_process(tmp_path):
+    """A job's programs compiled while JAX's own cache holds them (their kept files gone)
+    are compiled afresh all the same: the next process loads and runs them (it failed
+    with 'Function convert_broadcast_fusion not found' where the cache was read)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cache = tmp_path / "cache"
+    args = [sys.executable, "-m", "jlearn", "hydra.mode=RUN", "method=naive", "resume=false",
+            "experiment.n_per_cluster=2", "experiment.runs=2", "report.enabled=false",
+            "progress=false", f"jax.cache_dir={cache}", f"out={tmp_path / 'out'}"]
+    for i in range(3):
+        r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=root,
+                           env=dict(os.environ, JAX_PLATFORMS="cpu"))
+        assert r.returncode == 0, (i, r.stderr[-3000:])
+        if i == 0:
+            import shutil
+
+            shutil.rmtree(cache / programs.SUBDIR)

@@ -103,6 +103,10 @@ def test_the_drive_phases_numbers_are_checked():
      r"200 targets .*got 100000000"),
     (["experiment=reach_pose", "experiment.max_moves=100000000"],
      r"experiment.max_moves must be at most 21474836 with 100 targets"),
+    (["lock_timeout=-5"], r"lock_timeout must be -1 \(wait for the lock\) or seconds >= 0"),
+    (["experiment=drive", "experiment.camera.size=-4"],
+     r"^experiment.camera.size: CameraConfig.size must be an int >= 8, got -4"),
+    (["experiment=drive", "experiment.car.dt=0"], r"^experiment.car.dt: CarConfig.dt"),
     (["experiment.first_run=2147483640"], r"experiment.first_run must be at most 2147483638 "
      r"with experiment.runs=10 .*got 2147483640"),
 ])

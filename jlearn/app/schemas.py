@@ -402,6 +402,8 @@ def validate(cfg: DictConfig) -> None:
     from jlearn import lanes as lanes_lib
 
     _check(cfg.lanes in lanes_lib.LANES, "lanes", cfg.lanes, f"one of {lanes_lib.LANES}")
+    _check(cfg.lock_timeout == -1 or cfg.lock_timeout >= 0, "lock_timeout", cfg.lock_timeout,
+           "-1 (wait for the lock) or seconds >= 0")
     for (k, node), extras in EXTRAS.items():
         if k != kind:
             continue
@@ -443,7 +445,20 @@ def _config_error(kind: str, e: Exception) -> ConfigError:
     m2 = re.search(r"(LWPRConfig|MLPConfig)\.(\w+)", msg)
     if m2 and (not m or m.group(1) in HOISTED):
         where = f"{'lwpr' if m2.group(1) == 'LWPRConfig' else 'mlp'}.{m2.group(2)}"
+    m3 = re.search(r"\b(\w+Config)\.(\w+)", msg)
+    if not m and not m2 and m3:  # a nested config of the experiment (camera, car, ...)
+        node = nested_node(kind, m3.group(1))
+        where = f"experiment.{node}.{m3.group(2)}" if node else where
     return ConfigError(f"{where}: {msg}")
+
+
+def nested_node(kind: str, class_name: str) -> Optional[str]:
+    """The experiment field whose default is a `class_name` dataclass (None if none)."""
+    cls = _experiment_class(kind)
+    for f in dataclasses.fields(cls):
+        if type(field_default(cls, f.name)).__name__ == class_name:
+            return f.name
+    return None
 
 
 def experiment_data(cfg: DictConfig) -> Dict[str, Any]:

@@ -41,7 +41,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from machine import cpu_model  # noqa: E402
 
 from jlearn import arm as arm_lib  # noqa: E402
-from jlearn import lanes as lanes_lib  # noqa: E402
+from jlearn import runner  # noqa: E402
+from jlearn.protocols.reach import Reach  # noqa: E402
+from jlearn.runner import lanes as lanes_lib  # noqa: E402
 from jlearn import reach_pose as rp  # noqa: E402
 
 SIGMAS = (0.0007, 0.004, 0.008)
@@ -74,24 +76,11 @@ def kinematics_us(arm_name="kuka_lwr", n=50):
 def timed_batch(cfg, keys, sigmas, lanes="auto"):
     """(compile_s, run_s, result): AOT-compile run_batch's programs for a group of runs,
     then drive the chunks as run_batch does (lanes.drive, a host thread per group)."""
-    T = cfg.n_targets
-    mode = lanes_lib.resolve(lanes, cfg.learns)
-    cfg, variant = cfg.program(mode)  # the shared program of a looped variant
-    with cfg.precision_scope():
-        s = jnp.asarray(sigmas, cfg.dtype)
-        parts = lanes_lib.host_parts(mode, keys.shape[0])  # groups of runs, a thread each
-        group = keys[:-(-keys.shape[0] // parts)]
-        t0 = time.perf_counter()
-        init = rp._batch_init.lower(cfg, group, s, variant).compile()
-        st = init(group, s, variant)
-        chunk = jnp.asarray(rp.CHUNK_MOVES, jnp.int32)
-        advance = rp._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
-        result = rp._batch_result.lower(cfg, st, group).compile()
-        t1 = time.perf_counter()
-        out = lanes_lib.drive(lambda ks, sg: init(ks, sg, variant), advance, result, keys, s,
-                              T, rp.CHUNK_MOVES, parts=parts, scope=cfg.precision_scope)
-        t2 = time.perf_counter()
-    return t1 - t0, t2 - t1, rp.PoseResult(*(np.asarray(v) for v in out))
+    t0 = time.perf_counter()
+    b = runner.Batch(Reach(cfg), keys, sigmas, lanes=lanes).compile()
+    t1 = time.perf_counter()
+    res = b.run()
+    return t1 - t0, time.perf_counter() - t1, res
 
 
 def rows(a):
@@ -152,7 +141,7 @@ def main(argv=None):
     lines += ["", f"The sweep: {len(SIGMAS)} noise levels x runs per cell; {a.targets} targets per "
               f"cluster x 4 clusters; max_rfs {a.max_rfs}; float64; compile = ahead-of-time "
               "compile of the three programs; run = the chunked movement loop and the oracle; "
-              "lanes: vmap (lockstep) or loop (one loop per lane, jlearn.lanes).", "",
+              "lanes: vmap (lockstep) or loop (one loop per lane, jlearn.runner.lanes).", "",
               "| method | emitters | lanes | runs per cell | runs | compile s | run s | "
               "run s per run | moves/target | reached |",
               "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]

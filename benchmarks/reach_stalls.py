@@ -1,7 +1,7 @@
 """Trace the reaching runs movement by movement and measure why targets stall at the cap.
 
 For each method, runs of the paper sweep (keys fold_in(PRNGKey(seed), i), as `jlearn` draws
-them) are stepped one movement at a time on the host (`reach._step`). A target is *capped*
+them) are stepped one movement at a time on the host (the protocol's `step`). A target is *capped*
 when it used max_moves movements without being reached. For the trials of capped targets
 the script records: whether the trial was accepted (the next movement starts from a lower
 cost), the damping lambda, how far (wrapped joint-space norm, rad) the last accepted
@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from jlearn import arm, reach  # noqa: E402
+from jlearn import arm, reach, runner  # noqa: E402
+from jlearn.protocols import reach as protocol  # noqa: E402
 
 METHODS = {"integrated": "hybrid", "integrated_once": "hybrid_once", "integrated_model": "model"}
 
@@ -36,11 +37,12 @@ def wrapped_norm(dq):
     return float(np.linalg.norm(np.mod(dq + np.pi, 2 * np.pi) - np.pi))
 
 
-def trace_run(cfg, step, init, fk, key, sigma):
+def trace_run(cfg, fk, key, sigma):
     """Per target: list of trials (accepted, lam before, distance from the estimate) and
     whether the target capped."""
     n = 3
-    s = init(cfg, key, sigma)
+    p = protocol.Reach(cfg, runner.execution("loop"))
+    step, s = jax.jit(p.step), jax.jit(p.init)(key, sigma)
     targets, last = {}, {}
     q_est = None
     prev = None
@@ -52,7 +54,7 @@ def trace_run(cfg, step, init, fk, key, sigma):
             if pph == n + 1:
                 acc = (t == pt) and cost < pcost
                 targets.setdefault(pt, []).append((acc, plam, pdist))
-        if ph == reach._INIT:
+        if ph == protocol.INIT:
             q_est = None
         dist = wrapped_norm(q_acc - q_est) if q_est is not None else 0.0
         prev = (t, ph, cost, lam, dist)
@@ -61,7 +63,7 @@ def trace_run(cfg, step, init, fk, key, sigma):
             true = float(np.linalg.norm(x_d - np.asarray(fk(q_acc))))
             last[t] = (float(np.linalg.norm(np.asarray(s.lms.r))), true, dist)
         J_before = np.asarray(s.J)
-        s = step(cfg, s)
+        s = step(s)
         # A new Jacobian in use from now on: estimated at the accepted configuration.
         if int(s.t) == t and not np.array_equal(np.asarray(s.J), J_before):
             q_est = np.asarray(s.lms.q)
@@ -103,14 +105,12 @@ def main(argv=None):
     rows = []
     t0 = time.time()
     with jax.enable_x64(True):
-        step = jax.jit(reach._step, static_argnums=0)
-        init = jax.jit(reach._init, static_argnums=0)
         for name in a.methods.split(","):
             cfg = reach.ReachConfig(method="integrated", jacobian=METHODS[name], wrap=a.wrap)
             a_ = cfg.arm_model()
             fk = jax.jit(lambda q: arm.fk(a_, q))
             keys = [jax.random.fold_in(jax.random.PRNGKey(a.seed), i) for i in range(a.runs)]
-            runs = [trace_run(cfg, step, init, fk, k, a.sigma) for k in keys]
+            runs = [trace_run(cfg, fk, k, a.sigma) for k in keys]
             # The traced runs' own counts (reach.run: the same one-run program as the
             # trace); the batched program's beside them (a batch of several runs is
             # compiled differently from one run, and rounding can flip a decision).

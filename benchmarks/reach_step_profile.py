@@ -5,10 +5,14 @@ For the planar reach (ReachConfig defaults) and the pose experiment (PoseConfig 
 in a loop of --iters calls inside one compiled program (so dispatch is not counted), on a
 learner trained on --train samples of a run's kind. Parts: the kinematics pass, the
 learner update, the model Jacobian (learner Jacobian + pseudo-inverse), the integrated
-method's ascent (once per target), and a whole movement (`_step`, the state machine, in
-the middle of an integrated run). Prints and writes results/bench/reach_step_profile_<platform>.md.
+method's ascent (once per target), and a whole movement (the protocol's step, the state
+machine, in the middle of an integrated run). Prints and writes
+results/bench/reach_step_profile_<platform>.md. With --old PATH the same parts are timed
+for the jlearn source tree at PATH (e.g. a git worktree of an earlier commit) in a
+subprocess before this tree's, and the table shows both side by side.
 
   python benchmarks/reach_step_profile.py
+  python benchmarks/reach_step_profile.py --old /tmp/main-old
   XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python benchmarks/reach_step_profile.py --out ...
 """
 
@@ -16,10 +20,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import platform
+import subprocess
 import sys
 import time
+
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -51,9 +59,26 @@ def nudge(tree, v):
                         tree)
 
 
-def profile(name, cfg, arm, q0, x_of, init, step, iters, train):
+def protocol_parts(cfg, sigma):
+    """(init(key) -> state, step(state) -> state, ascend(model, x)) of one looped run of cfg,
+    through the protocol object where the tree has one (jlearn.protocols), else through the
+    module functions of the trees before it."""
+    try:
+        from jlearn import runner
+        from jlearn.protocols import reach as protocol
+    except ImportError:
+        mod = importlib.import_module(type(cfg).__module__)
+        return (lambda k: mod._init(cfg, k, sigma), lambda s: mod._step(cfg, s),
+                lambda m, x: mod.ascend(cfg, m, x))
+    p = protocol.Reach(cfg, runner.execution("loop"))
+    return (lambda k: p.init(k, sigma), p.step,
+            lambda m, x: protocol.ascend(cfg, p.learner(), m, x))
+
+
+def profile(name, cfg, arm, q0, x_of, sigma, iters, train):
     """Rows (experiment, part, us) for one experiment."""
     lc = cfg.learner_config()
+    init, step, ascend = protocol_parts(cfg, sigma)
     key = jax.random.PRNGKey(0)
     n = arm.n_joints
     qs = jnp.asarray(q0) + 0.3 * jax.random.uniform(key, (train, n), minval=-1, maxval=1)
@@ -75,10 +100,10 @@ def profile(name, cfg, arm, q0, x_of, init, step, iters, train):
     add("learner predict", per_call_us(lambda m: nudge(m, learner.predict(lc, m, x)[0]), model, iters))
     add("learner Jacobian", per_call_us(lambda m: nudge(m, learner.jacobian(lc, m, x)[1]), model, iters))
     add("ascent (once per target)", per_call_us(
-        lambda m: nudge(m, reach.ascend(cfg, m, x + 0.05)), model, max(iters // 10, 1)))
-    s = init(cfg, key)
-    s = jax.jit(lambda s: jax.lax.fori_loop(0, cfg.n_init + 40, lambda i, s: step(cfg, s), s))(s)
-    add("whole movement (integrated run)", per_call_us(lambda s: step(cfg, s), s, iters))
+        lambda m: nudge(m, ascend(m, x + 0.05)), model, max(iters // 10, 1)))
+    s = init(key)
+    s = jax.jit(lambda s: jax.lax.fori_loop(0, cfg.n_init + 40, lambda i, s: step(s), s))(s)
+    add("whole movement (integrated run)", per_call_us(step, s, iters))
     return rows
 
 
@@ -87,21 +112,32 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=200)
     ap.add_argument("--train", type=int, default=300)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--old", default=None, help="a jlearn source tree to time first (its root)")
+    ap.add_argument("--rows-json", default=None, help=argparse.SUPPRESS)  # --old's subprocess
     a = ap.parse_args(argv)
     out = a.out or os.path.join("results", "bench", f"reach_step_profile_{jax.default_backend()}.md")
+    old = {}
+    if a.old:
+        env = {**os.environ, "PYTHONPATH": os.path.abspath(a.old)}
+        res = subprocess.run([sys.executable, os.path.abspath(__file__), "--iters", str(a.iters),
+                              "--train", str(a.train), "--rows-json", "-"], env=env,
+                             capture_output=True, text=True, check=True)
+        old = {(e, p): us for e, p, us in json.loads(res.stdout.strip().splitlines()[-1])}
     rows = []
     with jax.enable_x64(True):
         cfg = reach.ReachConfig(method="integrated")
         arm = cfg.arm_model()
         rows += profile("reach (planar3)", cfg, arm, jnp.asarray([0.3, 0.6, 0.9]),
-                        lambda q: arm_lib.fk(arm, q), lambda c, k: reach._init(c, k, 0.03),
-                        reach._step, a.iters, a.train)
+                        lambda q: arm_lib.fk(arm, q), 0.03, a.iters, a.train)
         pc = rp.PoseConfig(method="integrated")
         parm = pc.arm_model()
         ref = rp.reference_orientation(pc)
         rows += profile("reach_pose (kuka_lwr)", pc, parm, jnp.asarray(pc.init_center),
-                        lambda q: arm_lib.pose(parm, q, ref, pc.rot_scale),
-                        lambda c, k: rp._init(c, k, 0.004), rp._step, a.iters, a.train)
+                        lambda q: arm_lib.pose(parm, q, ref, pc.rot_scale), 0.004, a.iters,
+                        a.train)
+    if a.rows_json:
+        print(json.dumps(rows))
+        return
     d = jax.devices()
     lines = ["# A reaching movement's parts: microseconds per call", "",
              f"- command: `{' '.join([os.path.basename(sys.executable)] + sys.argv)}`",
@@ -112,9 +148,16 @@ def main(argv=None):
              f"load average at start: {os.getloadavg()[0]:.1f}",
              f"- one lane, float64, each part compiled alone and called {a.iters} times in a "
              f"compiled loop (best of 3); learner trained on {a.train} samples near the start "
-             "configuration", "",
-             "| experiment | part | microseconds |", "|---|---|---:|"]
-    lines += [f"| {e} | {p} | {us:.1f} |" for e, p, us in rows]
+             "configuration", ""]
+    if old:
+        lines += [f"- old: the tree at `{a.old}`, timed in a subprocess just before; new: this "
+                  "tree", "", "| experiment | part | old us | new us | new / old |",
+                  "|---|---|---:|---:|---:|"]
+        lines += [f"| {e} | {p} | {old[(e, p)]:.1f} | {us:.1f} | {us / old[(e, p)]:.2f} |"
+                  for e, p, us in rows]
+    else:
+        lines += ["| experiment | part | microseconds |", "|---|---|---:|"]
+        lines += [f"| {e} | {p} | {us:.1f} |" for e, p, us in rows]
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -14,7 +14,7 @@ Modes (combinable):
                   N local devices (multi-GPU scaling, issue 6).
 
 --lanes vmap,loop times each variant with the lanes advancing in lockstep and in
-one loop per lane (jlearn.lanes; run_batch's "auto" picks per backend and method).
+one loop per lane (jlearn.runner.lanes; run_batch's "auto" picks per backend and method).
 --threads 1,auto times looped lanes driven from one host thread and from one per core
 (lanes.host_parts, run_batch's choice), and checks that both give the same arrays.
 
@@ -37,8 +37,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jlearn import lanes as lanes_lib
-from jlearn import reach
+from jlearn import reach, runner
+from jlearn.protocols.reach import Reach
+from jlearn.runner import lanes as lanes_lib
 from machine import cpu_model
 
 VARIANTS = {
@@ -80,31 +81,13 @@ def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto", threads="auto"):
     run_batch ("auto" resolves as there); threads: host threads (groups of runs),
     "auto" as run_batch chooses."""
     shard = devices is None or len(devices) > 1
-    T = cfg.n_targets
-    with cfg.precision_scope():
-        k, s, R = reach.place(keys, sigmas, shard=shard, devices=devices)
-        if devices is not None and len(devices) == 1:
-            k, s = jax.device_put(k, devices[0]), jax.device_put(s, devices[0])
-        n_dev = len(k.sharding.device_set) if hasattr(k, "sharding") else 1
-        mode = lanes_lib.resolve(lanes, cfg.learns, n_dev)
-        cfg, variant = cfg.program(mode)  # the shared program of a looped variant
-        parts = lanes_lib.host_parts(mode, R, n_dev)  # groups of runs, a host thread each
-        if threads != "auto":
-            parts = min(int(threads), R) if mode == "loop" else 1
-        group = k[:-(-k.shape[0] // parts)]
-        t0, p0 = time.perf_counter(), time.process_time()
-        init = reach._batch_init.lower(cfg, group, s, variant).compile()
-        st = init(group, s, variant)
-        chunk = jnp.asarray(reach.CHUNK_MOVES, jnp.int32)
-        advance = reach._advance.lower(cfg, chunk, st, mode, variant is not None).compile()
-        result = reach._batch_result.lower(cfg, st).compile()
-        t1, p1 = time.perf_counter(), time.process_time()
-        out = lanes_lib.drive(lambda ks, sg: init(ks, sg, variant), advance,
-                              lambda st, ks: result(st), k, s, T, reach.CHUNK_MOVES,
-                              parts=parts, scope=cfg.precision_scope)
-        t2, p2 = time.perf_counter(), time.process_time()
+    t0, p0 = time.perf_counter(), time.process_time()
+    b = runner.Batch(Reach(cfg), keys, sigmas, shard=shard, devices=devices, lanes=lanes,
+                     parts=None if threads == "auto" else int(threads)).compile()
+    t1, p1 = time.perf_counter(), time.process_time()
+    res = b.run()
+    t2, p2 = time.perf_counter(), time.process_time()
     CPU_TIMES.append((p1 - p0, p2 - p1))
-    res = reach.ReachResult(*(np.asarray(v)[:, :R] for v in out))
     return t1 - t0, t2 - t1, res
 
 

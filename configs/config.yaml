@@ -1,7 +1,7 @@
 # jlearn's primary config. `jlearn` with no arguments runs the chapter's reaching
 # reproduction: methods lm, naive, integrated (hybrid Jacobian), integrated_once (the earlier
 # hybrid rule) and integrated_model (the chapter as written) are the sweep axis; inside each
-# job 3 noise levels x 10 runs are batched in one compiled program (lanes: jlearn.lanes).
+# job 3 noise levels x 10 runs are batched in one compiled program (lanes: jlearn.runner.lanes).
 # Jobs and the report go under `out` (outputs/, git-ignored); `out=results/reach/paper`
 # rewrites the committed copy. The named sweeps (sweeps/, `jlearn -cn NAME`) extend this file.
 # _self_ comes before the groups so that a group (experiment=drive) may set hydra.* itself;
@@ -83,7 +83,7 @@ hydra:
       Lanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap) or each
       in its own loop (lanes=loop); lanes=auto (default) loops for the learning methods on
       a CPU, the loops split over its cores (one host thread each), and runs lockstep
-      elsewhere (jlearn.lanes).
+      elsewhere (jlearn.runner.lanes).
 
       Progress bars (jobs, targets) are drawn where stderr is a terminal, unless
       progress=false; a redirected log gets none.

@@ -321,6 +321,13 @@ def select(pred, if_true: Arm, if_false: Arm) -> Arm:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(pred, a, b), if_true, if_false)
 
 
+def keyframe(arm: Arm, name: str = "home") -> tuple[float, ...] | None:
+    """The joint angles (rad) of the arm's MJCF keyframe `name`; None where it has none."""
+    mj = mujoco.MjModel.from_xml_string(arm.source)
+    k = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_KEY, name)
+    return None if k < 0 else tuple(float(v) for v in mj.key_qpos[k])
+
+
 def n_joints(arm: Arm) -> int:
     """Number of (hinge) joints = length of q."""
     return arm.n_joints

@@ -10,9 +10,10 @@ report keeps every program), JAX's version and trace-affecting flags, XLA_FLAGS 
 backend. The executable is serialized (jax.experimental.serialize_executable) under JAX's
 cache directory, in `jlearn-programs/`, and loaded by a later process without tracing. It is
 jax.jit on accelerators (`directory`), while JAX has no cache directory, for arguments
-spread over several devices, and for a closure (whose name does not say its values).
+spread over several devices, for a closure (whose name does not say its values), and on a
+JAX whose private APIs it needs are not known (jlearn.jax_private).
 
-A program kept here is compiled afresh rather than read from JAX's cache (_without_jax_cache
+A program kept here is compiled afresh rather than read from JAX's cache (jlearn.jax_private
 says why). A file holds its full key and the sha256 of its payload, checked before the
 payload is read: a file that fails (changed bytes, another key's file copied over it) or
 does not load (another jaxlib) is compiled again and replaced; a program that cannot be
@@ -21,7 +22,6 @@ serialized runs through jax.jit.
 
 from __future__ import annotations
 
-import contextlib
 import enum
 import functools
 import hashlib
@@ -32,6 +32,8 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jaxlib
+
+from jlearn import jax_private
 
 from jlearn import source
 
@@ -55,64 +57,15 @@ def directory() -> str | None:
     return os.path.join(os.path.expanduser(root), SUBDIR)
 
 
-def _trace_flags() -> tuple:
+def _trace_flags() -> tuple | None:
     """The values of JAX's flags that enter jit's own cache key (x64, matmul precision,
-    ...), less objects without a stable value."""
-    try:
-        from jax._src import config as jax_config
-
-        ctx = jax_config.trace_context()
-    except Exception:  # another JAX: the flags that matter here
-        ctx = (jax.config.jax_enable_x64, jax.config.jax_default_matmul_precision)
+    ...), less objects without a stable value; None where this JAX does not say them
+    (jlearn.jax_private), and then no program is kept."""
+    ctx = jax_private.trace_context()
+    if ctx is None:
+        return None
     keep = (type(None), bool, int, float, str, enum.Enum)
     return tuple(v if isinstance(v, keep) else type(v).__name__ for v in ctx)
-
-
-@functools.cache
-def _ffi_ready() -> bool:
-    """Whether the custom-call handlers a loaded CPU executable may call are set up: jax
-    sets up its LAPACK kernels when it lowers a linear-algebra op, which a loaded program
-    never does (jax.export sets them up the same way)."""
-    if jax.default_backend() != "cpu":
-        return True
-    try:
-        from jax._src.lax import linalg
-
-        linalg.initialize_lapack()
-        return True
-    except Exception:  # another JAX: keep to jax.jit on the CPU
-        return False
-
-
-_FRESH = threading.Lock()
-
-
-@contextlib.contextmanager
-def _fresh_compile(jax_config, cache):
-    """jax's cache off for this thread, and its once-per-process decision whether to use
-    the cache (compilation_cache.is_cache_used, memoized) taken again inside and after:
-    with the flag alone, a process that had compiled anything before still read from it."""
-    with _FRESH, jax_config.enable_compilation_cache(False):
-        cache.reset_cache()
-        try:
-            yield
-        finally:
-            cache.reset_cache()
-
-
-def _without_jax_cache():
-    """A context in which jax compiles afresh, not from its persistent cache: an XLA:CPU
-    executable that jax read from its cache serializes without the code of some of its
-    kernels (a process that loads it fails with 'Function ... not found')."""
-    try:
-        from jax._src import compilation_cache
-        from jax._src import config as jax_config
-
-        if not callable(getattr(compilation_cache, "reset_cache", None)):
-            return None
-        return _fresh_compile(jax_config, compilation_cache)
-    except Exception:
-        return None
 
 
 def _on_default_device(leaf) -> bool:
@@ -162,7 +115,8 @@ class _Program:
         root = directory()
         dynamic = [a for i, a in enumerate(args) if i not in self.static]
         leaves, tree = jax.tree.flatten(dynamic)
-        if (root is None or not self.keepable or not _ffi_ready()
+        if (root is None or not self.keepable or not jax_private.initialize_lapack()
+                or _trace_flags() is None
                 or not all(map(_on_default_device, leaves))):
             return self.jitted(*args)
         key = self.key(args, leaves, tree)
@@ -202,7 +156,7 @@ class _Program:
             except Exception:  # another jaxlib: compile it again
                 exe = None
         if exe is None:
-            fresh = _without_jax_cache()
+            fresh = jax_private.fresh_compilation()
             if fresh is None:  # another JAX: no way to compile afresh
                 self.plain.add(key)
                 return None

@@ -1,4 +1,4 @@
-"""jlearn.lanes: lockstep and per-lane loops against a plain Python loop per lane."""
+"""jlearn.runner.lanes: lockstep and per-lane loops against a plain Python loop per lane."""
 
 from typing import NamedTuple
 
@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import lanes, lwpr
+from jlearn import lwpr, runner
+from jlearn.runner import lanes
+
 
 def _step(s):
     """One step of a toy run: count up to its own stop; x accumulates a lane-dependent sum.
@@ -64,46 +66,56 @@ def test_resolve():
 
 class _Run(NamedTuple):
     """A toy run for `lanes.advance`: n movements of its own stop; every third is a
-    target's end, whose start counts up `phase` (q0, lms: carried as they are)."""
+    target's end (go), whose start counts up `phase`."""
 
     n: jax.Array
     stop: jax.Array
     phase: jax.Array
-    q0: jax.Array
-    lms: jax.Array
+    go: jax.Array
 
 
-def _parts(seen, ex):
-    seen.append(ex)
+class _Toy:
+    """A protocol of _Run: move / starting / start / step / done, counting its starts."""
 
-    def move(s):
+    def __init__(self):
+        self.starts = 0
+
+    def move(self, s):
         go = (s.n < s.stop) & ((s.n + 1) % 3 == 0)
-        return s._replace(n=jnp.where(s.n < s.stop, s.n + 1, s.n)), go, s.q0, s.q0
+        return s._replace(n=jnp.where(s.n < s.stop, s.n + 1, s.n), go=go)
 
-    def start(s, go, q, x):
-        return jnp.where(go, s.phase + 1, s.phase), s.q0, s.lms
+    def starting(self, s):
+        return s.go
 
-    return move, start
+    def start(self, s):
+        self.starts += 1  # traced once per program
+        return s._replace(phase=jnp.where(s.go, s.phase + 1, s.phase))
+
+    def step(self, s):
+        s = self.move(s)
+        return jax.lax.cond(self.starting(s), self.start, lambda s: s, s)
+
+    def done(self, s):
+        return s.n >= s.stop
 
 
 @pytest.mark.parametrize("mode", ["loop", "vmap"])
 def test_advance_runs_each_lane_and_starts_only_where_a_target_ended(mode):
     stop = jnp.asarray([[3, 0, 7], [1, 5, 9]], jnp.int32)
     z = jnp.zeros_like(stop)
-    s = _Run(z, stop, z, jnp.zeros(stop.shape, jnp.float32), z)
-    seen = []
-    out = jax.jit(lambda s: lanes.advance(lambda ex: _parts(seen, ex), mode,
-                                          lambda r: r.n < r.stop, 100, s))(s)
+    s = _Run(z, stop, z, jnp.zeros(stop.shape, bool))
+    toy = _Toy()
+    out = jax.jit(lambda s: lanes.advance(toy, mode, 100, s))(s)
     np.testing.assert_array_equal(out.n, stop)  # each lane moved to its own stop
     np.testing.assert_array_equal(out.phase, stop // 3)  # one start per third movement
-    assert seen == [lanes.execution(mode)]
+    assert toy.starts == 1
 
 
 def test_execution_per_mode():
-    assert lanes.execution("loop") == lwpr.Execution(learn_chunk=8, chunk_buckets=1)
-    assert lanes.execution("vmap") == lwpr.Execution(learn_chunk=0)
+    assert runner.execution("loop") == lwpr.Execution(learn_chunk=8, chunk_buckets=1)
+    assert runner.execution("vmap") == lwpr.Execution(learn_chunk=0)
     with pytest.raises(ValueError, match="mode='auto'"):
-        lanes.execution("auto")
+        runner.execution("auto")
 
 
 def test_drive_splits_runs_into_host_threads_with_equal_results():

@@ -22,9 +22,16 @@ import pytest
 import reach_reference as ref
 from jlearn import arm as arm_lib
 from jlearn import lwpr
-from jlearn import reach
+from jlearn import learner, reach, runner
+from jlearn.protocols import reach as protocol
+from jlearn.runner import run as run_mod
 
 planar_fk = ref.planar_fk
+
+
+def _looped(cfg):
+    """The protocol of cfg as a run in its own loop executes it (its own program)."""
+    return protocol.Reach(cfg, runner.execution("loop"))
 
 
 def reference_lm(cfg, key, sigma, targets):
@@ -93,13 +100,14 @@ def _phases(trace):
 def _trace(cfg, key, sigma):
     """jlearn's own movement trace: (target, phase, last accepted q, its cost,
     q0, J) before each movement."""
-    step = jax.jit(reach._step, static_argnums=0)
-    s = jax.jit(reach._init, static_argnums=0)(cfg, key, sigma)
+    p = _looped(cfg)
+    step = jax.jit(p.step)
+    s = jax.jit(p.init)(key, sigma)
     out = []
     while int(s.t) < cfg.n_targets:
         out.append((int(s.t), int(s.phase), np.asarray(s.lms.q), float(s.lms.cost), np.asarray(s.q0),
                     np.asarray(s.J)))
-        s = step(cfg, s)
+        s = step(s)
     return out
 
 
@@ -284,13 +292,14 @@ def test_same_key_same_result(cfg_lm, lm_result):
 
 
 def _jit_vs_eager(cfg, n_steps):
-    s = jax.jit(reach._init, static_argnums=0)(cfg, jax.random.PRNGKey(11), 0.03)
-    step = jax.jit(reach._step, static_argnums=0)
+    p = _looped(cfg)
+    s = jax.jit(p.init)(jax.random.PRNGKey(11), 0.03)
+    step = jax.jit(p.step)
     sj = se = s
     for _ in range(n_steps):
-        sj = step(cfg, sj)
+        sj = step(sj)
         with jax.disable_jit():
-            se = reach._step(cfg, se)
+            se = p.step(se)
     assert int(sj.m) == n_steps - cfg.n_init  # initial-set movements are not counted
     for a, b in zip(jax.tree.leaves(sj), jax.tree.leaves(se)):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-9, atol=1e-12)
@@ -332,8 +341,9 @@ def test_common_random_numbers_across_sigma_and_method():
 
     @jax.jit
     def start(sigma):  # draws + the uncounted initial-set movements
-        s = reach._init(cfg_lm, key, sigma)
-        return jax.lax.fori_loop(0, cfg_lm.n_init, lambda i, s: reach._step(cfg_lm, s), s)
+        p = _looped(cfg_lm)
+        s = p.init(key, sigma)
+        return jax.lax.fori_loop(0, cfg_lm.n_init, lambda i, s: p.step(s), s)
 
     s0, s1, s2 = (start(s) for s in (0.0, 0.02, 0.05))
     assert int(s0.m) == 0 and int(s0.phase) == 1 and int(s0.t) == 0
@@ -491,7 +501,7 @@ def test_shared_program_runs_the_variant_of_its_config(jk):
     the rounding of two programs (1.5e-6 dm seen after a capped target's 30 movements)."""
     cfg = reach.ReachConfig(method="integrated", jacobian=jk, **LEARN)
     with cfg.precision_scope():
-        own = reach._run_jit(cfg, KEY_REF, SIGMA_REF)
+        own = run_mod._run_jit(_looped(cfg), KEY_REF, SIGMA_REF)
     shared = _run(cfg, 3)
     np.testing.assert_array_equal(np.asarray(shared.moves), np.asarray(own.moves))
     np.testing.assert_allclose(np.asarray(shared.error), np.asarray(own.error), rtol=0, atol=1e-4)
@@ -517,8 +527,9 @@ def test_batched_programs_have_no_host_callbacks():
     cfg = reach.ReachConfig(method="lm", n_per_cluster=1, max_moves=10)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     sig = jnp.asarray([0.03])
-    s = reach._batch_init(cfg, keys, sig)
-    text = reach._advance.lower(cfg, jnp.asarray(4, jnp.int32), s).as_text()
+    p = protocol.Reach(cfg, runner.execution("vmap"))
+    s = run_mod._batch_init(p, keys, sig)
+    text = run_mod._advance.lower(p, jnp.asarray(4, jnp.int32), s).as_text()
     assert "while" in text  # the lowering is the movement loop ...
     assert "callback" not in text.lower()  # ... with nothing calling the host
 
@@ -542,9 +553,9 @@ def _fitted_model(cfg):
 def test_ascent_reaches_the_w_cut_level_set():
     cfg = reach.ReachConfig()
     lc, model, X = _fitted_model(cfg)
-    f = lambda x: float(reach._min_max_logw(cfg.learner_config(), model, jnp.asarray(x)))
+    f = lambda x: float(learner.log_readiness(cfg.learner_config(), model, jnp.asarray(x)))
     L = np.log(cfg.w_cut)
-    asc = jax.jit(functools.partial(reach.ascend, cfg))
+    asc = jax.jit(functools.partial(protocol.ascend, cfg, cfg.learner_config()))
     for xd in ([-4.0, 2.0], [5.0, -3.0], X.mean(0) + [3.0, 0.0]):
         xt = np.asarray(asc(model, jnp.asarray(xd)))
         assert f(xd) < L
@@ -563,7 +574,7 @@ def test_pinv_tall_matches_numpy():
     rng = np.random.default_rng(1)
     cases = [rng.normal(size=(3, 2)), np.outer(rng.normal(size=3), rng.normal(size=2)),
              np.zeros((3, 2)), 1e-3 * rng.normal(size=(3, 2))]
-    pinv = jax.jit(reach._pinv_tall)
+    pinv = jax.jit(protocol.pinv_tall)
     for G in cases:
         J = np.asarray(pinv(jnp.asarray(G)))
         np.testing.assert_allclose(J, np.linalg.pinv(G), rtol=1e-9, atol=1e-9)

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import reach_reference as ref
-from jlearn import lanes, learner, mlp, reach, results
+from jlearn import learner, mlp, reach, results
+from jlearn.protocols import reach as protocol
 
 KEYS = jax.random.split(jax.random.PRNGKey(42), 2)
 SIGMAS = (0.03,)
@@ -38,7 +39,7 @@ def test_config_nests_the_experiments_mlp():
     assert cfg.learner_config() is cfg.mlp
     lw = reach.ReachConfig().learner_config()
     assert isinstance(lw, learner.LWPRLearner) and lw.config == reach.ReachConfig().lwpr
-    assert lw.cutoff == reach.ReachConfig().cutoff and lw.execution == lanes.execution("loop")
+    assert lw.cutoff == reach.ReachConfig().cutoff and lw.execution is None
     assert hash(cfg) != hash(reach.ReachConfig(**{**SMALL, "mlp": dict(window=2 * WINDOW)}))
 
 
@@ -83,7 +84,7 @@ def test_ascent_reaches_the_w_cut_level_set_of_the_networks_readiness():
     state, X = _fitted(lc)
     f = lambda x: float(learner.log_readiness(lc, state, jnp.asarray(x)))
     L = np.log(cfg.w_cut)
-    asc = jax.jit(functools.partial(reach.ascend, cfg))
+    asc = jax.jit(functools.partial(protocol.ascend, cfg, lc))
     for xd in ([-4.0, 2.0], [5.0, -3.0], X.mean(0) + [3.0, 0.0]):
         xt = np.asarray(asc(state, jnp.asarray(xd)))
         assert f(xd) < L
@@ -105,11 +106,11 @@ def test_model_jacobian_of_the_network_inverts_its_ik_jacobian():
     lc = cfg.learner_config()
     state, X = _fitted(lc)
     x = jnp.asarray(X[3])
-    J = np.asarray(reach._model_J(lc, state, x))
+    J = np.asarray(protocol.model_jacobian(lc, state, x))
     h = 1e-5
     G = np.stack([(np.asarray(learner.predict(lc, state, x + h * e)[0])
                    - np.asarray(learner.predict(lc, state, x - h * e)[0])) / (2 * h)
                   for e in np.eye(2)], axis=1)
     np.testing.assert_allclose(J, np.linalg.pinv(G), rtol=1e-5, atol=1e-7)
-    assert bool(reach._has_jacobian(lc, cfg.cutoff, state, x))
-    assert not bool(reach._has_jacobian(lc, cfg.cutoff, state, x + 10.0))
+    assert bool(protocol.has_jacobian(lc, cfg.cutoff, state, x))
+    assert not bool(protocol.has_jacobian(lc, cfg.cutoff, state, x + 10.0))

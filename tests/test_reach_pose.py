@@ -18,6 +18,10 @@ from scipy.spatial.transform import Rotation
 
 from jlearn import arm as A
 from jlearn import reach_pose as rp
+from jlearn import runner
+from jlearn.protocols import pose as pose_task
+from jlearn.protocols.reach import Reach
+from jlearn.runner import run as run_mod
 
 TINY = dict(cluster_angles=(-35.0, 35.0), n_per_cluster=2, max_moves=30, n_init=10,
             oracle_iterations=20, lwpr=dict(max_rfs=32))
@@ -105,8 +109,8 @@ def test_the_arm_changes_at_target_k():
     from it on (MuJoCo's C kinematics of the edited model as the reference)."""
     cfg = rp.PoseConfig(**TINY, **CHANGE)
     q = np.asarray([0.3, 0.7, -0.2, 1.3, 0.4, 1.0, -0.5])
-    before = rp._site(cfg, jnp.asarray(1), jnp.asarray(q))
-    after = rp._site(cfg, jnp.asarray(2), jnp.asarray(q))
+    before = pose_task._site(cfg, jnp.asarray(1), jnp.asarray(q))
+    after = pose_task._site(cfg, jnp.asarray(2), jnp.asarray(q))
     for k, tool in ((before, 0.10), (after, 0.20)):
         p, R = _mj_site(q, tool=tool)
         np.testing.assert_allclose(np.asarray(k.pos), p, atol=1e-12)
@@ -219,7 +223,7 @@ def test_naive_and_integrated_share_one_program_that_runs_each_variant():
         logging.getLogger("jax").removeHandler(h)
     for c, shared in zip(cfgs, runs):
         with c.precision_scope():
-            own = rp._run_jit(c, key, 0.004)
+            own = run_mod._run_jit(Reach(c, runner.execution("loop")), key, 0.004)
         np.testing.assert_array_equal(np.asarray(shared.moves), np.asarray(own.moves))
 
 

@@ -3,7 +3,7 @@
 `jlearn` with no arguments runs the chapter's reaching reproduction (section 4.1): methods
 lm, naive, integrated, integrated_once and integrated_model, each a Hydra job, and inside
 each job 3 noise levels x 10 runs batched in one `reach.run_batch` call (in lockstep or a
-loop per run: jlearn.lanes). Every job writes under `out` (default
+loop per run: jlearn.runner.lanes). Every job writes under `out` (default
 `outputs/<experiment>/<sweep_name>/`, git-ignored), in a folder named by its overrides;
 rerunning a command resumes there. When the sweep ends, `JLearnCallback` writes the report
 of exactly that sweep's jobs. `jlearn -cn NAME` runs the named sweep sweeps/NAME.yaml.
@@ -35,7 +35,8 @@ from jlearn.app.backend import (BASIC_LAUNCHER, CPU_FUSION_FLAG_REMOVED_IN,
                                 NO_CPU_FUSION_EMITTERS, cpu_fusion_flag,
                                 cpu_fusion_flag_known, setup_jax, start_backend)
 from jlearn.app.identity import NEUTRAL_KEYS, code_files, code_hash, job_tag, signature
-from jlearn.app.jobs import (LockTimeout, check_job_files, finished, job_files_current,
+from jlearn.app.jobs import (LockTimeout, check_job_files, derive_pose_values, finished,
+                             job_files_current,
                              job_lock, lanes_mode, log, reach_expect, run_drive, run_job,
                              run_keys, run_reach, run_reach_pose, show_progress)
 from jlearn.app.sweeps import JLearnCallback, _command, count_jobs, sweep_job_dirs

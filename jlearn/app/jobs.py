@@ -3,7 +3,7 @@ is skipped), its runs with progress, and its files (config.yaml, the results fil
 summary, each written atomically).
 
 A reaching job batches all runs x noise levels of one method in one `run_batch` call (in
-lockstep or a loop per run: jlearn.lanes); a driving job runs the scenario with its seeds
+lockstep or a loop per run: jlearn.runner.lanes); a driving job runs the scenario with its seeds
 vmapped and writes its tables and figures.
 """
 
@@ -21,13 +21,13 @@ from jlearn import results
 from jlearn.app.backend import setup_jax, start_backend
 from jlearn.app.identity import job_tag, signature
 from jlearn.app.paths import CONFIG_FILE, LOCK_FILE, RESULTS_FILE, job_dir
-from jlearn.app.schemas import (JaxConf, experiment_config, experiment_kind, to_drive_config,
-                                to_plain, to_reach_config, validate)
+from jlearn.app.schemas import (JaxConf, _check, _node_of, experiment_config, experiment_kind,
+                                to_drive_config, to_plain, to_reach_config, validate)
 
 
 def lanes_mode(lanes: str, learns: bool) -> str:
-    """The lanes mode a job ran with ("auto" resolved for this backend; jlearn.lanes)."""
-    from jlearn import lanes as lanes_lib
+    """The lanes mode a job ran with ("auto" resolved for this backend; jlearn.runner.lanes)."""
+    from jlearn.runner import lanes as lanes_lib
 
     return lanes_lib.resolve(lanes, learns)
 
@@ -234,6 +234,28 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     return {"skipped": False, "path": path, "elapsed_s": elapsed}
 
 
+def derive_pose_values(cfg: DictConfig, pcfg) -> None:
+    """The values the pose experiment derives from its arm (PoseConfig.derived; noise.levels
+    where null: PoseConfig.noise_levels), set in cfg and logged with the key that overrides
+    each."""
+    parts = [f"{_node_of('reach_pose', f)}={_short(v)} ({how})" for f, (v, how) in pcfg.derived().items()]
+    if cfg.noise.levels is None:
+        cfg.noise.levels = list(pcfg.noise_levels())
+        parts.append(f"noise.levels={_short(pcfg.noise_levels())} (the study's levels x the "
+                     f"workspace scale {pcfg.workspace_scale():.4g})")
+        _check(len(cfg.noise.labels) == len(cfg.noise.levels), "noise.labels", cfg.noise.labels,
+               f"a list of {len(cfg.noise.levels)} labels (one per derived level)")
+    if parts:
+        log(f"arm {pcfg.arm}: derived " + "; ".join(parts))
+
+
+def _short(v):
+    """A derived value for the log: floats to 4 significant digits."""
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(str(_short(e)) for e in v) + "]"
+    return float(f"{v:.4g}") if isinstance(v, float) else v
+
+
 def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     """One pose job: all runs x noise levels of one method in one `reach_pose.run_batch` call;
     its arrays are checked by jlearn.report.pose."""
@@ -241,6 +263,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     from jlearn.report import pose as pose_report
 
     pcfg = experiment_config(cfg)
+    derive_pose_values(cfg, pcfg)
     sig = signature(cfg)
     path = os.path.join(out_dir, RESULTS_FILE)
     e = cfg.experiment

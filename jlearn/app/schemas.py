@@ -82,10 +82,12 @@ class NoiseConf:
     """Measurement noise levels, batched inside one job: the `noise` group (configs/noise/,
     paper.yaml the chapter's three levels) declares them; this schema only checks them."""
 
-    levels: List[float]
+    levels: Optional[List[float]]  # null: the experiment's own (the pose experiment: from its arm)
     labels: List[str]
 
     def __post_init__(self):
+        if self.levels is None:
+            return
         _check(len(self.levels) >= 1, "noise.levels", self.levels, "a non-empty list")
         _check(all(s >= 0 for s in self.levels), "noise.levels", self.levels, ">= 0 each")
         _check(len(self.labels) == len(self.levels), "noise.labels", self.labels,
@@ -151,7 +153,7 @@ DERIVED = {"lwpr": ("n_in", "n_out"), "mlp": ("n_in", "n_out")}
 REACH_GROUPS = {
     "method": ("method", "jacobian", "damping", "lam0", "fd_h", "w_cut", "fd_lam_reset",
                "ascent_steps", "bisect_steps"),
-    "arm": ("arm", "limits", "wrap"),
+    "arm": ("arm", "limits", "wrap", "tip_site"),
     "learner": ("learner",),
 }
 REACH_KEYS = {("arm", "arm"): "name", ("learner", "learner"): "name"}
@@ -326,7 +328,7 @@ class JLearnConf:
     sweep_name: str = "paper"
     out: str = "outputs/${experiment.name}/${sweep_name}"  # where the jobs and report go
     progress: bool = True  # progress bars, drawn only where stderr is a terminal
-    lanes: str = "auto"  # how a job's runs advance: auto | vmap | loop (jlearn.lanes)
+    lanes: str = "auto"  # how a job's runs advance: auto | vmap | loop (jlearn.runner.lanes)
     resume: bool = True  # skip a job whose results (same config and code) pass the checks
     lock_timeout: float = -1.0  # seconds to wait for a job folder another process holds; -1: wait
 
@@ -373,6 +375,8 @@ def check_keys(node: Any, path: str = "") -> None:
     """ConfigError for a key that a `+KEY=VALUE` override added to a schema node (the
     experiments' dataclasses would drop it unread)."""
     if isinstance(node, ListConfig):
+        if node._is_none():  # a null list (the pose experiment's derived noise.levels)
+            return
         for i, v in enumerate(node):
             check_keys(v, f"{path}[{i}]")
         return
@@ -397,9 +401,11 @@ def validate(cfg: DictConfig) -> None:
     check_ranges({k: to_plain(cfg[k]) if OmegaConf.is_config(cfg[k]) else cfg[k]
                   for k in cfg if k != "hydra"})
     NoiseConf(**to_plain(cfg.noise))
+    _check(cfg.noise.levels is not None or kind == "reach_pose", "noise.levels", None,
+           "a list of levels (only the pose experiment derives its own)")
     ReportConf(**to_plain(cfg.report))
     JaxConf(**to_plain(cfg.jax))
-    from jlearn import lanes as lanes_lib
+    from jlearn.runner import lanes as lanes_lib
 
     _check(cfg.lanes in lanes_lib.LANES, "lanes", cfg.lanes, f"one of {lanes_lib.LANES}")
     _check(cfg.lock_timeout == -1 or cfg.lock_timeout >= 0, "lock_timeout", cfg.lock_timeout,

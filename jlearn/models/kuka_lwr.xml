@@ -17,7 +17,8 @@
      jlearn.arm.load(..., tool_offset=d) moves it to d along the flange z, and
      load(..., link_lengths={"link4": l}) sets a body's distance from its parent
      (link2: d1, link4: d3, link6: d5, flange: d7).
-     Joint 6 at 0 puts the axes of joints 5 and 7 on one line (the wrist singularity). -->
+     Joint 6 at 0 puts the axes of joints 5 and 7 on one line (the wrist singularity).
+     Keyframe "home": the pose study's initial configuration (elbow and wrist bent). -->
 <mujoco model="kuka_lwr">
   <compiler angle="degree" autolimits="true"/>
   <option gravity="0 0 0"/>
@@ -67,4 +68,7 @@
       </body>
     </body>
   </worldbody>
+  <keyframe>
+    <key name="home" qpos="0 0.7 0 1.3 0 1.0 0"/>
+  </keyframe>
 </mujoco>

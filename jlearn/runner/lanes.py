@@ -1,7 +1,8 @@
 """How a batch of independent runs advances: in lockstep, or one loop per lane.
 
-A batch of runs (reach.run_batch, reach_pose.run_batch) is a pytree with leading (S, R)
-axes, one lane per (noise level, seed), advanced by a one-run step `step(s) -> s`:
+A batch of runs (jlearn.runner.run_batch) is a pytree with leading (S, R) axes, one lane
+per (noise level, seed), advanced by a protocol's one-run step (init / step / done / result;
+jlearn.protocols.reach.Reach):
 
 - "vmap": the lanes step together (jax.vmap); the loop runs while any lane has work, so
   every lane pays for every iteration of the slowest, and a branch one lane takes (the
@@ -14,14 +15,11 @@ axes, one lane per (noise level, seed), advanced by a one-run step `step(s) -> s
   together, ran several times faster vmapped.
 - "auto": "loop" on a CPU backend with a single device for methods that learn, else "vmap".
 
-Either way a lane's numbers are those of one run (`reach.run`), up to the rounding of
+Either way a lane's numbers are those of one run (`runner.run`), up to the rounding of
 differently compiled programs; over many movements that rounding can tip a decision, so
-the two modes' runs agree in distribution rather than bit for bit.
-
-The mode also picks how an LWPR learner's update executes (`execution`; results do not
-depend on it beyond rounding): a run in its own loop (`loop`, and a single `run`) gathers
-the RFs that take part in a sample, 8 slots a round, since a handful do; lanes in lockstep
-compute every slot, which keeps the lanes' work the same shape.
+the two modes' runs agree in distribution rather than bit for bit. In lockstep, a step is
+the protocol's `move` for every lane, then its `start` (the next target's setup) only where
+`starting` holds for some lane.
 
 `drive` is the host side of a batch: compiled chunks of movements until every lane is done,
 progress between them. Looped lanes on a CPU split into one group per core, each group
@@ -32,7 +30,6 @@ dispatches would run one after the other): a lane's numbers do not depend on its
 from __future__ import annotations
 
 import contextlib
-import functools
 import os
 import threading
 from collections.abc import Callable
@@ -43,15 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jlearn import lwpr
-
 LANES = ("auto", "vmap", "loop")
-
-# LWPR engine execution per mode (module docstring). Looped, the gathered update halved the
-# run time of the learning pose batches and cut the planar sweep's by a third, for a few
-# seconds more compilation (results/bench/reach_sweep_cpu.md, reach_pose_sweep_cpu.md).
-_EXECUTION = {"loop": lwpr.Execution(learn_chunk=8, chunk_buckets=1),
-              "vmap": lwpr.Execution(learn_chunk=0)}
 
 
 def check(lanes) -> str:
@@ -85,7 +74,8 @@ def drive(init: Callable, advance: Callable, result: Callable, keys, sigmas, n_t
     """The runs of (sigma, key) for every sigma and key, as NumPy arrays of leading axes (S, R).
 
     init(keys, sigmas) -> s; advance(k, s) -> (s, targets done by the slowest lane), up to k
-    movements (k traced); result(s, keys) -> the tuple of per-lane arrays. The host calls
+    movements (k traced); result(s, keys) -> a (named) tuple of per-lane arrays, of whose
+    type the return is. The host calls
     advance in chunks of `chunk` movements until every lane is done, and progress(done,
     n_targets) between chunks when the slowest lane has moved on, and once at the end.
     parts > 1: the keys split into that many equal groups (the last key repeated to pad),
@@ -132,15 +122,9 @@ def drive(init: Callable, advance: Callable, result: Callable, keys, sigmas, n_t
             outs = list(pool.map(run, range(len(groups)), states))
     if progress is not None:
         progress(n_targets, n_targets)
-    return tuple(np.concatenate([np.asarray(o[j]) for o in outs], axis=1)[:, :R]
-                 for j in range(len(outs[0])))
-
-
-def execution(mode: str) -> lwpr.Execution:
-    """The LWPR execution of a run advanced in `mode` ("loop" or "vmap")."""
-    if mode not in _EXECUTION:
-        raise ValueError(f"mode={mode!r}: expected 'loop' or 'vmap' (resolve 'auto' first)")
-    return _EXECUTION[mode]
+    cols = [np.concatenate([np.asarray(o[j]) for o in outs], axis=1)[:, :R]
+            for j in range(len(outs[0]))]
+    return type(outs[0])._make(cols) if hasattr(outs[0], "_make") else tuple(cols)
 
 
 def over(f: Callable) -> Callable:
@@ -148,28 +132,22 @@ def over(f: Callable) -> Callable:
     return jax.vmap(jax.vmap(f))
 
 
-def move_then_start(move: Callable, start: Callable, s):
-    """move(s), then start(...) only where some lane finished a target, so that the next
-    target's setup (with the integrated method's ascent) is skipped in the other
-    movements. move(s) -> (s, go, q, x); start(s, go, q, x) -> (phase, q0, lms), which
-    replace the state's fields. For one run, or for lanes (move and start over lanes)."""
-    s, go, q, x = move(s)
-    phase, q0, lms = jax.lax.cond(jnp.any(go), lambda: start(s, go, q, x),
-                                  lambda: (s.phase, s.q0, s.lms))
-    return s._replace(phase=phase, q0=q0, lms=lms)
+def advance(protocol, mode: str, k, s):
+    """Up to k steps of every lane of s in `mode` ("loop" or "vmap") while the protocol's
+    `done` does not hold for it."""
 
+    def running(st):
+        return ~protocol.done(st)
 
-def advance(parts: Callable[[lwpr.Execution], tuple], mode: str,
-            running: Callable[[Any], jax.Array], k, s):
-    """Up to k movements of every lane of s in `mode` ("loop" or "vmap"), while running
-    holds (a lane's test, such as `s.t < T`, that also applies elementwise to the lanes).
-    parts(execution) -> (move, start): the one-run halves of a movement
-    (`move_then_start`), the learner executing as `execution(mode)`."""
-    move, start = parts(execution(mode))
     if mode == "loop":
-        return loop(functools.partial(move_then_start, move, start), running, k, s)
-    step = functools.partial(move_then_start, over(move), over(start))
-    return lockstep(step, running, k, s)
+        return loop(protocol.step, running, k, s)
+
+    def step_lanes(st):
+        st = over(protocol.move)(st)
+        return jax.lax.cond(jnp.any(over(protocol.starting)(st)), over(protocol.start),
+                            lambda st: st, st)
+
+    return lockstep(step_lanes, running, k, s)
 
 
 def loop(step: Callable[[Any], Any], running: Callable[[Any], jax.Array], k, s):

@@ -73,7 +73,7 @@ def run(protocol, key, sigma):
     """One run of the protocol for (key, sigma), in its own compiled loop and precision."""
     check_sigma(sigma)
     with protocol.scope():
-        p, variant = _program(protocol, "loop")
+        p, variant = _program(protocol, mode="loop")
         return _run_jit(p, key, sigma, variant)
 
 

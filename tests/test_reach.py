@@ -24,7 +24,7 @@ from jlearn import arm as arm_lib
 from jlearn import lwpr
 from jlearn import learner, reach, runner
 from jlearn.protocols import reach as protocol
-from jlearn.runner import run as run_mod
+from jlearn.runner import runs as run_mod
 
 planar_fk = ref.planar_fk
 

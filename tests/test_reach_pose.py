@@ -21,7 +21,7 @@ from jlearn import reach_pose as rp
 from jlearn import runner
 from jlearn.protocols import pose as pose_task
 from jlearn.protocols.reach import Reach
-from jlearn.runner import run as run_mod
+from jlearn.runner import runs as run_mod
 
 TINY = dict(cluster_angles=(-35.0, 35.0), n_per_cluster=2, max_moves=30, n_init=10,
             oracle_iterations=20, lwpr=dict(max_rfs=32))

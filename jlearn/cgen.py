@@ -333,6 +333,17 @@ def build(source: str) -> str:
     return path
 
 
+def kept_libraries() -> list[str]:
+    """The libraries kept in `cache_dir()` that are unchanged since built (`_kept`)."""
+    folder = cache_dir()
+    try:
+        names = sorted(os.listdir(folder))
+    except OSError:
+        return []
+    paths = [os.path.join(folder, n) for n in names if n.endswith(".so")]
+    return [p for p in paths if _kept(p, os.path.basename(p)[:-len(".so")])]
+
+
 def _stamp(path: str) -> str:
     """The file beside a kept library that records what it was built for."""
     return path[:-len(".so")] + ".sha256"

@@ -68,6 +68,16 @@ def _trace_flags() -> tuple | None:
     return tuple(v if isinstance(v, keep) else type(v).__name__ for v in ctx)
 
 
+@functools.cache
+def _kernels() -> None:
+    """jlearn's own FFI kernels (the C++ LWPR kernels built so far) registered, as a trace
+    that calls one registers it, so that a kept program calling them loads."""
+    if jax.default_backend() == "cpu":
+        from jlearn.lwpr import fused_cpu
+
+        fused_cpu.register_built()
+
+
 def _on_default_device(leaf) -> bool:
     sharding = getattr(leaf, "sharding", None)
     if sharding is None:
@@ -152,6 +162,7 @@ class _Program:
                     blob = _unpack(fh.read(), key)
                 if blob is not None:
                     payload, in_tree, out_tree = pickle.loads(blob)
+                    _kernels()
                     exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
             except Exception:  # another jaxlib: compile it again
                 exe = None

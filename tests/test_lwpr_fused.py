@@ -9,6 +9,10 @@ the same slots, the same counters, floats equal to rounding.
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -372,3 +376,48 @@ def test_kstate_bad_arguments_named():
         fused.update(other, ks, jnp.zeros(2), jnp.zeros(1))
     with pytest.raises(ValueError, match="block=3"):
         fused.update(cfg, ks, jnp.zeros(2), jnp.zeros(1), block=3, interpret=True)
+
+
+TRACES = []
+
+
+def _kept_update(cfg, ks, x, y):
+    """One fused update, counted when traced (for the kept-program test)."""
+    TRACES.append(1)
+    return fused.update(cfg, ks, x, y)
+
+
+KEPT = textwrap.dedent("""
+    import sys, jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    import tests.test_lwpr_fused as t
+    from jlearn import lwpr, programs
+    from jlearn.lwpr import fused
+    cfg = t._small()
+    ks = fused.to_kstate(cfg, lwpr.init(cfg))
+    f = programs.jit(t._kept_update, static_argnums=0)
+    ks, y = f(cfg, ks, np.array([0.1, 0.2]), np.array([0.3]))
+    ks, y = f(cfg, ks, np.array([0.1, 0.25]), np.array([0.4]))
+    print("traces", len(t.TRACES), "y", *np.asarray(y).tolist())
+""")
+
+
+@ON_CPU
+def test_a_kept_program_with_the_cpu_kernel_loads_in_a_new_process(tmp_path):
+    """jlearn.programs keeps a program that calls the C++ kernel; a new process
+    registers the built kernels and loads it without tracing (not compiling it
+    again), with the same result."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+
+    def run():
+        r = subprocess.run([sys.executable, "-c", KEPT, str(tmp_path)], cwd=root, env=env,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return [ln for ln in r.stdout.splitlines() if ln.startswith("traces")][0].split()
+
+    made, loaded = run(), run()
+    assert made[1] == "1" and loaded[1] == "0", (made, loaded)
+    assert made[3:] == loaded[3:]

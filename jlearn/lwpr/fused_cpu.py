@@ -503,11 +503,12 @@ def source(cfg: LWPRConfig, dt_name: str) -> str:
     return cgen.PRELUDE + text
 
 
-@functools.lru_cache(maxsize=None)
-def target(cfg: LWPRConfig, dt_name: str, handler: str = "fit") -> str:
-    """The FFI target name of handler ("fit" or "update") of cfg's kernel
-    (built or found, loaded, registered)."""
-    path = cgen.build(source(cfg, dt_name))
+HANDLERS = ("fit", "update", "predict", "jacobian")  # a kernel library's FFI handlers
+
+
+def _register(path: str, handler: str) -> str:
+    """handler of the library at path loaded and registered with XLA (once); its
+    target name, which follows from the path alone."""
     if (path, handler) not in _TARGETS:
         lib = ctypes.cdll.LoadLibrary(path)
         name = f"jlearn_lwpr_{handler}_" + os.path.basename(path).split(".")[0]
@@ -516,6 +517,29 @@ def target(cfg: LWPRConfig, dt_name: str, handler: str = "fit") -> str:
         _LIBS.append(lib)
         _TARGETS[path, handler] = name
     return _TARGETS[path, handler]
+
+
+@functools.lru_cache(maxsize=None)
+def target(cfg: LWPRConfig, dt_name: str, handler: str = "fit") -> str:
+    """The FFI target name of handler (one of HANDLERS) of cfg's kernel (built or
+    found, loaded, registered)."""
+    return _register(cgen.build(source(cfg, dt_name)), handler)
+
+
+def register_built() -> int:
+    """The handlers of every kernel library kept unchanged in `cgen.cache_dir()`
+    registered, as building it registers them: a program kept by
+    `jlearn.programs` calls them by name, and loads in a new process only once
+    they are. Returns how many handlers."""
+    n = 0
+    for path in cgen.kept_libraries():
+        for handler in HANDLERS:
+            try:
+                _register(path, handler)
+                n += 1
+            except (OSError, AttributeError):  # not one of these kernels' libraries
+                continue
+    return n
 
 
 def run(cfg: LWPRConfig, lay, rfs: RFState, xn, yn, ok):

@@ -22,6 +22,7 @@ Prints a Markdown table and writes results/bench/drive_frame_<platform>.md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import itertools
 import os
@@ -45,6 +46,9 @@ def _args(argv=None):
     ap.add_argument("--gist-steps", default="default",
                     help="Gist sample steps per scale, e.g. 2,2,4,4; 'none' for every pixel "
                          "(default: DriveConfig's)")
+    ap.add_argument("--lanes", choices=("auto", "vmap", "loop"), default="auto",
+                    help="how a batch of cars advances (scenario.run_phase, jlearn.lanes): "
+                         "auto loops on a CPU, one group of cars per core")
     ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
     ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")
     ap.add_argument("--batch-frames", type=int, default=4, help="frames per timed call, vmapped cars")
@@ -231,15 +235,16 @@ def main(a):
             for manual in (True, False):
                 demo = jnp.asarray(1000 if manual else 0, jnp.int32)
                 learn = jnp.asarray(manual)
-                if B == 1 and a.world == "chapter":
+                if B == 1:
                     n = a.frames
-                    c = carry_for(cfg, w, ls, jax.random.PRNGKey(1))
+                    w1 = w if wb is None else jax.tree_util.tree_map(lambda x: x[0], wb)
+                    c = carry_for(cfg, w1, ls, jax.random.PRNGKey(1))
                     if not manual:
                         c = c._replace(op=scenario.operator.init(True))
-                    fn = lambda c=c, n=n, demo=demo, learn=learn: scenario.run_chunk(  # noqa: E731
-                        cfg, lc, n, w, per, c, demo, learn)[1]["u_exec"]
+                    fn = lambda c=c, n=n, demo=demo, learn=learn, w1=w1: scenario.run_chunk(  # noqa: E731
+                        cfg, lc, n, w1, per, c, demo, learn)[1]["u_exec"]
                 else:
-                    n = a.frames if B == 1 else a.batch_frames
+                    n = a.batch_frames
                     keys = jax.random.split(jax.random.PRNGKey(1), B)
                     lsb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), ls)
                     if wb is None:
@@ -248,10 +253,13 @@ def main(a):
                         c = jax.vmap(lambda ww, kk, l: carry_for(cfg, ww, l, kk))(wb, keys, lsb)
                     if not manual:
                         c = c._replace(op=jax.vmap(lambda _: scenario.operator.init(True))(keys))
-                    run = scenario.run_chunk_batch if wb is None else scenario.run_chunk_worlds
+                    ph = Phase("bench", laps=1.0, demo_corners=1000 if manual else 0,
+                               learn=manual)
+                    bcfg = dataclasses.replace(cfg, chunk=n)
+                    how = True if wb is None else "worlds"
                     ww = w if wb is None else wb
-                    fn = lambda c=c, n=n, demo=demo, learn=learn, run=run, ww=ww: run(  # noqa: E731
-                        cfg, lc, n, ww, per, c, demo, learn)[1]["u_exec"]
+                    fn = lambda c=c, n=n, ph=ph, bcfg=bcfg, how=how, ww=ww: scenario.run_phase(  # noqa: E731
+                        bcfg, lc, ww, per, c, ph, how, n=n, lanes=a.lanes)[1]["u_exec"]
                 wall, cpu = timed(fn, a.repeats)
                 fw = np.median(wall) / (n * B)
                 fc = np.median(cpu) / (n * B)
@@ -273,7 +281,7 @@ def main(a):
         f"- worlds: {'each car its own drawn world (world=random, ' + str(a.distinct) + ' distinct, repeated), run_chunk_worlds' if a.world == 'random' else 'the chapter world shared by the cars'}",
         f"- jax {jax.__version__}, dtype {jnp.zeros(()).dtype}, camera {cfg.camera.size} x "
         f"{cfg.camera.size}, Gist {gist.n_features(cfg.gist)} features (sample steps "
-        f"{cfg.gist.sample_steps}), LWPR max_rfs "
+        f"{getattr(cfg.gist, 'sample_steps', None)}), LWPR max_rfs "
         f"{lcfg.max_rfs}, max_proj {lcfg.max_proj}, diag_only",
         f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
         f"load average at end: {load}",

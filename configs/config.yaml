@@ -112,6 +112,8 @@ hydra:
         jlearn experiment.precision=float32 arm.wrap=first      other settings
         jlearn experiment=drive                        the driving scenario
         jlearn experiment=drive world=random experiment.seeds=4   driving over randomised worlds
+        jlearn experiment=drive experiment.laps_scale=0.5   a quick look: every driving phase half as long
+        jlearn -cn drive_seeds_100                     the 100-world driving study in 5 seed blocks, one report
         jlearn experiment=reach_pose arm=kuka_lwr      6-DoF pose reaching with the 7-DoF arm
         jlearn-report outputs/reach/paper              rebuild a report
 

@@ -122,12 +122,14 @@ def test_launchers_compose(launcher, target):
         assert "export XLA_PYTHON_CLIENT_PREALLOCATE=false" in c.hydra.launcher.setup
 
 
-def _field(rc, key):
+def _field(rc, key, cfg=None):
     if key == "learner":
         return rc.learner
     node, name = key.split(".", 1)
     if node in ("lwpr", "mlp"):
         return getattr(getattr(rc, node), name)
+    if cfg is not None and node == "experiment" and not hasattr(rc, name):
+        return cfg.experiment[name]  # the app's own values (app.EXTRAS: seeds, first_seed)
     return getattr(rc, {"arm.name": "arm"}.get(key, name))
 
 
@@ -149,7 +151,8 @@ def test_every_sweep_file_composes_every_job(sweep):
             if key == "method":
                 assert cj.method.name == val and rc.method == cj.method.method
             else:
-                assert str(_field(rc, key)) in (val, str(float(val)) if val[0].isdigit() else val)
+                assert str(_field(rc, key, cj)) in (val, str(float(val)) if val[0].isdigit()
+                                                    else val)
 
 
 def test_sweep_sizes_and_methods():

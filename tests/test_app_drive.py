@@ -146,7 +146,7 @@ SHORT = ["experiment=drive", "experiment.layout=small",
 def _fake_experiment(calls, spread=False):
     """A stand-in for scenario.run_experiment on _fake_records (spread: each seed its own
     path and cross-track)."""
-    def fake_run_experiment(cfg, seeds=1, key=None, log=print):
+    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto"):
         calls.append((cfg, seeds))
         recs, frames = _fake_records(cfg, seeds)
         if spread:
@@ -291,3 +291,109 @@ def test_cli_runs_a_tiny_scenario_end_to_end(tmp_path):
         assert int(rows[ph]["n_rfs"]) == int(a[f"{ph}/n_rfs"][0, -1])
     r = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0 and "skipped" in r.stdout
+
+
+# --------------------------------------------------------------------------
+# A study in seed blocks
+
+
+BLOCK_PHASES = ("experiment.phases=[{name: cw, laps: 0.3, demo_corners: 1}, "
+                "{name: markers, laps: 0.2, learn: false, markers: b}]")
+
+
+def _seed_records(cfg, seed_ids):
+    """Frame records in which each seed's frames depend on its id alone: seed s is released
+    after 10 + 7 (s mod 5) frames; a correction starts in the markers phase of every third."""
+    frames = scenario.phase_frames(cfg)
+    recs = {}
+    for ph, n in frames.items():
+        rec = {f: np.zeros((len(seed_ids), n)) for f in results.DRIVE_FIELDS}
+        rec["mode"] = np.zeros((len(seed_ids), n), np.int32)
+        rec["released"] = np.zeros((len(seed_ids), n), bool)
+        for i, s in enumerate(seed_ids):
+            r = 10 + 7 * (s % 5) if ph == "cw" else 0
+            rec["mode"][i, r:] = 1
+            rec["released"][i, r:] = True
+            if ph == "markers" and s % 3 == 0:
+                rec["mode"][i, 20:40] = 2
+            rec["progress"][i] = np.linspace(0, 0.3 + 0.01 * s, n)
+            rec["corners"][i] = np.minimum(np.arange(n) // 8, 4)
+            rec["cross_track"][i] = 0.01 * np.sin(np.arange(n) / (3.0 + s))
+        recs[ph] = rec
+    return recs, frames
+
+
+def test_seed_blocks_combine_into_the_one_job_table(tmp_path, monkeypatch):
+    """Seeds 0-4 as blocks (0-1, 2-4: experiment.first_seed, experiment.seeds) through
+    run_drive, combined by report.drive.combine, give the claims and metric tables of the
+    same seeds in one job; the block jobs' folders name their seeds."""
+    from jlearn.report import drive as drive_report
+
+    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto"):
+        ids = list(range(first_seed, first_seed + seeds))
+        recs, frames = _seed_records(cfg, ids)
+        widths = {"cw": 0.5, "markers": 0.5}
+        rows = scenario.phase_tables(cfg, recs, widths, ids)
+        return dict(records=recs, rows=rows, mean_rows=scenario.mean_rows(rows, cfg),
+                    lane_widths=widths, lwpr_cfg=cfg.lwpr,
+                    learner_cfg=scenario.learner_config(cfg, cfg.lwpr), info={"init_D": 1.0},
+                    timing={"total": 1.0}, seeds=seeds, frames=frames, seed_ids=ids,
+                    world_facts=[{"seed": i, "corners": 4 + i % 3} for i in ids])
+
+    monkeypatch.setattr(scenario, "run_experiment", fake_run_experiment)
+    base = ["experiment=drive", "experiment.layout=small", BLOCK_PHASES, "progress=false"]
+    one = str(tmp_path / "one")
+    app.run_drive(_compose([*base, "experiment.seeds=5"]), one)
+    blocks = []
+    for first, n in ((2, 3), (0, 2)):
+        over = [*base, f"experiment.first_seed={first}", f"experiment.seeds={n}"]
+        name = os.path.basename(_compose(over, hydra=True).hydra.run.dir)
+        assert f"experiment.first_seed={first}" in name and f"experiment.seeds={n}" in name
+        blocks.append(str(tmp_path / "sweep" / name))
+        app.run_drive(_compose(over), blocks[-1])
+    drive_report.combine([str(tmp_path / "sweep")], str(tmp_path / "report"), n_boot=500)
+    drive_report.combine([one], str(tmp_path / "report_one"), n_boot=500)
+    for f in ("claims.md", "claims.csv", "metrics.md", "metrics.csv", "worlds.csv"):
+        a = (tmp_path / "report" / f).read_text()
+        b = (tmp_path / "report_one" / f).read_text()
+        assert a.split("\n", 1)[1] == b.split("\n", 1)[1] if f == "claims.md" else a == b, f
+    assert "| markers: no intervention" not in a  # the table, not a stand-in
+    claims = (tmp_path / "report" / "claims.csv").read_text()
+    assert "0.6" in claims  # markers: seeds 0 and 3 of 0-4 intervene, 3 of 5 clean
+    blk = (tmp_path / "report" / "blocks.md").read_text()
+    assert "| 0-1 |" in blk and "| 2-4 |" in blk
+    # a block of another config, or a seed in two blocks, is refused by name
+    other = str(tmp_path / "sweep" / "other")
+    app.run_drive(_compose([*base, "experiment.first_seed=4", "experiment.seeds=1"]), other)
+    with pytest.raises(results.ResultsError, match="seed 4 is in both"):
+        drive_report.combine([str(tmp_path / "sweep")], str(tmp_path / "bad"))
+    app.run_drive(_compose([*base, "experiment.first_seed=5", "experiment.w_ref=0.05"]), other)
+    with pytest.raises(results.ResultsError, match="different configs"):
+        drive_report.combine([str(tmp_path / "sweep")], str(tmp_path / "bad"))
+
+
+def test_drive_sweep_of_seed_blocks_and_laps_scale():
+    """The named study sweeps experiment.first_seed only (not config.yaml's reaching
+    methods); experiment.laps_scale shrinks every phase; bad values are named."""
+    from hydra import compose as hcompose
+
+    with initialize_config_dir(config_dir=app.SWEEPS_DIR, version_base="1.3"):
+        c = hcompose("drive_seeds_100", overrides=[f"hydra.searchpath=[file://{app.CONFIG_DIR}]"],
+                     return_hydra_config=True)
+    assert dict(c.hydra.sweeper.params) == {"experiment.first_seed": "0,20,40,60,80"}
+    assert c.experiment.seeds == 20 and c.experiment.world.world == "random"
+    plain = _compose(["experiment=drive"], hydra=True)
+    assert plain.hydra.sweeper.params is None
+    full = scenario.phase_frames(app.to_drive_config(_compose(["experiment=drive"])))
+    half = scenario.phase_frames(app.to_drive_config(_compose(["experiment=drive",
+                                                                "experiment.laps_scale=0.5"])))
+    for ph, n in full.items():
+        assert half[ph] < n and abs(half[ph] - n / 2) <= 150, ph
+    every_pixel = app.to_drive_config(_compose(["experiment=drive",
+                                                "experiment.gist.sample_steps=null"]))
+    assert every_pixel.gist.sample_steps is None and scenario.DriveConfig().gist.sample_steps \
+        == scenario.GIST_STEPS
+    with pytest.raises(app.ConfigError, match="experiment.laps_scale"):
+        app.to_drive_config(_compose(["experiment=drive", "experiment.laps_scale=0"]))
+    with pytest.raises(app.ConfigError, match="experiment.first_seed"):
+        app.to_drive_config(_compose(["experiment=drive", "experiment.first_seed=-1"]))

@@ -90,3 +90,106 @@ def test_claims_table_and_distribution_figure(tmp_path):
         Phase("road", 1.0, learn=False, layout="notch"), Phase("recheck_cw", 1.0, learn=False)))
     path = plots.distributions(cfg, _rows(), str(tmp_path / "d.png"))
     assert (tmp_path / "d.png").stat().st_size > 5000 and path.endswith("d.png")
+
+
+# --------------------------------------------------------------------------
+# A run you can watch
+
+
+def _modes():
+    """Two phases of 200 frames: demonstrated until frame 50, then autonomous with a
+    correction over frames 120-150; the second autonomous from the start, one correction
+    at frame 30."""
+    m0 = np.full(200, 1, np.int32)
+    m0[:50] = 0
+    m0[120:150] = 2
+    m1 = np.ones(200, np.int32)
+    m1[30:60] = 2
+    return m0, m1
+
+
+def test_events_are_the_release_and_each_intervention():
+    m0, m1 = _modes()
+    recs = {"cw": {"mode": m0[None], "released": (np.arange(200) >= 50)[None]},
+            "markers": {"mode": m1[None], "released": np.ones((1, 200), bool)}}
+    assert plots.events(recs) == [("cw", 50, "release"), ("cw", 120, "intervention"),
+                                  ("markers", 30, "intervention")]
+
+
+def test_animation_of_a_seed_is_a_small_gif(tmp_path):
+    """A GIF of one seed of a drawn world: one frame per shown step (before_s to after_s
+    around each event, every stride-th), the camera rendered from the poses; under 1 MB."""
+    from PIL import Image
+
+    from jlearn.drive import camera, scenario, track, worlds
+    from jlearn.report import drive as drive_report
+
+    import jax.numpy as jnp
+
+    ranges = worlds.WorldRanges(world="random", max_grid=3, tiles=(8, 9), corners=(4, 6),
+                                straight_tiles=(0, 1), lane_width=(0.45, 0.5), px_per_m=40.0,
+                                margin=1.0)
+    cfg = DriveConfig(layout="small", px_per_m=40.0, world=ranges,
+                      camera=camera.CameraConfig(size=64),
+                      phases=(Phase("cw", 1.0, demo_corners=1),
+                              Phase("markers", 1.0, learn=False, markers="b")))
+    ws = drive_report.seed_worlds(cfg, 3)
+    recs = {}
+    for (name, (w, g)), m in zip(ws.items(), _modes()):
+        s = np.linspace(0, 0.5 * float(w.trk.length), 200)
+        poses = np.stack([np.asarray(track.pose_at(w.trk, jnp.asarray(v, jnp.float32)))
+                          for v in s[::10]])
+        pose = np.stack([np.interp(np.arange(200), np.arange(0, 200, 10), poses[:, k])
+                         for k in range(3)], axis=1)
+        recs[name] = {"x": pose[None, :, 0], "y": pose[None, :, 1], "yaw": pose[None, :, 2],
+                      "mode": m[None], "released": (np.cumsum(m == 1) > 0)[None]}
+    path, n = plots.animation(cfg, recs, ws, str(tmp_path / "s.gif"), label="seed 3")
+    # 3 events, 1 s before and 2 s after each at 30 Hz, every 6th frame
+    assert n == len(range(20, 111, 6)) + len(range(90, 181, 6)) + len(range(0, 91, 6))
+    im = Image.open(path)
+    assert im.n_frames == n and 0 < (tmp_path / "s.gif").stat().st_size < 1_000_000
+    assert scenario.phase_spec(cfg, cfg.phases[1], 3).markers != \
+        scenario.phase_spec(cfg, cfg.phases[0], 3).markers
+
+
+# --------------------------------------------------------------------------
+# World features and failure
+
+
+def test_logistic_fit_matches_a_direct_minimisation():
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(80, 2))
+    y = (rng.random(80) < 1 / (1 + np.exp(-(0.3 + 1.5 * X[:, 0] - 0.8 * X[:, 1])))).astype(float)
+    b, se = metrics.logistic_fit(X, y, ridge=0.01)
+    A = np.column_stack([np.ones(80), X])
+
+    def nll(v):
+        z = A @ v
+        return np.sum(np.logaddexp(0, z) - y * z) + 0.005 * np.sum(v[1:] ** 2)
+
+    ref = minimize(nll, np.zeros(3), method="BFGS", options={"gtol": 1e-10}).x
+    np.testing.assert_allclose(b, ref, atol=1e-5)
+    assert np.all(se > 0) and b[1] > 0 > b[2]
+
+
+def test_failure_factors_stratify_by_corners():
+    """Seeds 0-5: the 6-corner worlds (seeds 3-5) fail the cw claim, the 4-corner ones pass."""
+    rows, facts = [], []
+    for s in range(6):
+        rows.append(_row("cw", s, demo_laps=1.45, clean_laps=0 if s >= 3 else 2))
+        facts.append(dict(seed=s, corners=6 if s >= 3 else 4, tiles=12, lane_width=0.4 + 0.03 * s,
+                          teacher_noise_std=0.05, gain=1.0, gamma=1.0, offset=0.0, d_height=0.0,
+                          d_pitch_deg=0.0, ground="grass", road="dark",
+                          markers="disc" if s % 2 else "none"))
+    f = metrics.failure_factors(rows, facts, "cw")
+    assert f["n"] == 6 and f["failures"] == 3
+    by = {(r["feature"], r["value"]): r for r in f["strata"]}
+    assert by[("corners", "4")]["rate"] == 0.0 and by[("corners", "6")]["rate"] == 1.0
+    assert by[("markers", "disc")]["seeds"] == 3
+    lo, hi = by[("corners", "6")]["lo"], by[("corners", "6")]["hi"]
+    assert 0.4 < lo < 0.5 and hi == pytest.approx(1.0)  # Wilson interval of 3 of 3
+    fit = {r["feature"]: r for r in f["fit"]}
+    assert fit["corners"]["coef"] > 0 and "gamma" not in fit  # constant features are left out
+    assert "| corners | 6 | 3 | 3 | 1.00 |" in metrics.factors_markdown(f)

@@ -18,3 +18,5 @@ sweep_name: scenario
 
 hydra:
   mode: RUN
+  sweeper:
+    params: null  # not the reaching methods of config.yaml: a drive sweep names its own axes

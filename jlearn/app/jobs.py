@@ -325,14 +325,15 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     t0 = time.time()
     with jax.enable_x64(cfg.jax.x64):
         res = scenario.run_experiment(dcfg, seeds=int(e.seeds),
-                                      key=jax.random.PRNGKey(int(e.seed)), log=log)
+                                      key=jax.random.PRNGKey(int(e.seed)), log=log,
+                                      first_seed=int(e.first_seed), lanes=cfg.lanes)
     elapsed = time.time() - t0
     arrays = {f"{ph}/{k}": np.asarray(v) for ph, rec in res["records"].items()
               for k, v in rec.items()}
     meta = {
         "experiment": "drive", "sweep_name": cfg.sweep_name, "signature": sig,
-        "seeds": int(e.seeds), "seed": int(e.seed), "frames": res["frames"],
-        "config": _asdict(dcfg), "lwpr_config": _asdict(res["lwpr_cfg"]), "info": res["info"],
+        "seeds": int(e.seeds), "seed": int(e.seed), "first_seed": int(e.first_seed),
+        "frames": res["frames"], "config": _asdict(dcfg), "lwpr_config": _asdict(res["lwpr_cfg"]), "info": res["info"],
         "learner_config": _asdict(res["learner_cfg"]), "seed_ids": res["seed_ids"],
         "world_facts": res["world_facts"],
         "timing": res["timing"], "lane_widths": res["lane_widths"], "elapsed_s": elapsed,

@@ -166,7 +166,7 @@ EXTRAS = {
                                    ("seed", int, 0, 0), ("first_run", int, 0, 0)),
     ("reach_pose", "method"): (("name", str, "integrated", None),),
     ("drive", "experiment"): (("name", str, "drive", None), ("seeds", int, 1, 1),
-                              ("seed", int, 0, 0)),
+                              ("seed", int, 0, 0), ("first_seed", int, 0, 0)),
 }
 
 
@@ -233,7 +233,10 @@ def schema_of(cls: type, name: str, default: Any = None, only: Optional[Sequence
         elif isinstance(v, (tuple, list)):
             kinds = {type(e) for e in v}
             et = kinds.pop() if len(kinds) == 1 and next(iter(kinds)) in _PRIMITIVES else Any
-            specs.append((key, List[et], field(default_factory=lambda v=v: list(v))))
+            lt = List[et]
+            if type(None) in typing.get_args(hints.get(f.name)):  # e.g. tuple | None
+                lt = Optional[lt]
+            specs.append((key, lt, field(default_factory=lambda v=v: list(v))))
         else:
             specs.append((key, _hydra_type(hints.get(f.name), None if v is MISSING else v),
                           field(default=v)))

@@ -120,6 +120,17 @@ class JLearnCallback(Callback):
 
     @staticmethod
     def _report(config: DictConfig, root: str, job_dirs: List[str]) -> None:
+        if config.report.enabled and config.experiment.name == "drive" and len(job_dirs) > 1:
+            from jlearn.report import drive as drive_report
+
+            out = os.path.join(root, "report")
+            try:
+                drive_report.combine(job_dirs, out, n_boot=config.report.n_boot,
+                                     command=_command())
+            except Exception as e:
+                raise SystemExit(f"jlearn: report failed: {e}") from None
+            log(f"report of {len(job_dirs)} seed block(s): {os.path.join(out, 'claims.md')}")
+            return
         if not config.report.enabled or config.experiment.name not in ("reach", "reach_pose"):
             return
         if config.experiment.name == "reach_pose":

@@ -279,3 +279,122 @@ def claims_markdown(claim_rows, level: float = 0.95) -> str:
         lines.append(f"| \"{c['sentence']}\" | {c['criterion']} | {c['n']} | {c['rate']:.2f} "
                      f"| {ci} | {v} |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------
+# Which world features go with failure (world="random")
+# --------------------------------------------------------------------------
+
+# numeric features of a drawn world (scenario.make_drawn_worlds' facts) the fit takes
+FACTORS = ("corners", "tiles", "lane_width", "teacher_noise_std", "gain", "gamma", "offset",
+           "d_height", "d_pitch_deg")
+# the looks and markers, stratified
+CATEGORIES = ("ground", "road", "markers")
+
+
+def logistic_fit(X, y, ridge: float = 1e-2, iters: int = 50):
+    """Logistic regression of y (0/1) on the columns of X plus an intercept, by Newton's
+    method (IRLS) on the log-likelihood with a small ridge penalty ridge |b|^2 / 2 on the
+    slopes (it keeps a separable sample finite). Returns (coef (1 + p,), standard errors
+    from the inverse of the penalised Hessian, the intercept first)."""
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    A = np.column_stack([np.ones(len(y)), X])
+    pen = np.full(A.shape[1], ridge)
+    pen[0] = 0.0
+    b = np.zeros(A.shape[1])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-A @ b))
+        g = A.T @ (y - p) - pen * b
+        H = (A * (p * (1 - p))[:, None]).T @ A + np.diag(pen)
+        step = np.linalg.solve(H, g)
+        b = b + step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    p = 1.0 / (1.0 + np.exp(-A @ b))
+    H = (A * (p * (1 - p))[:, None]).T @ A + np.diag(pen)
+    return b, np.sqrt(np.diag(np.linalg.inv(H)))
+
+
+def _wilson(k: int, n: int, z: float = 1.96):
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return c - h, c + h
+
+
+def failure_factors(rows, facts, claim: str = "cw") -> dict:
+    """How the world features of `facts` (one dict per seed, world="random"; features not
+    in every seed's facts are left out) go with a seed failing `claim`
+    (`claim_outcomes`): 'n', 'failures'; 'strata': rows (feature,
+    value or bin, seeds, failures, rate, Wilson 95% CI) by corner count, by lane width and
+    teacher noise in thirds of the seeds, and by each CATEGORIES look; 'fit': rows
+    (feature, coef, se, z) of `logistic_fit` of failure on the FACTORS, each standardised
+    (coef: change in log-odds per standard deviation)."""
+    seeds, ok, _, _ = claim_outcomes(rows)[claim]
+    fail = {s: 1 - int(o) for s, o in zip(seeds, ok)}
+    fx = {int(d["seed"]): d for d in facts if int(d["seed"]) in fail}
+    ids = sorted(fx)
+    y = np.asarray([fail[s] for s in ids], float)
+    strata = []
+
+    def add(feature, label, sel):
+        sel = np.asarray(sel, bool)
+        n, k = int(sel.sum()), int(y[sel].sum())
+        lo, hi = _wilson(k, n)
+        strata.append(dict(feature=feature, value=label, seeds=n, failures=k,
+                           rate=k / n if n else float("nan"), lo=lo, hi=hi))
+
+    def has(name):
+        return all(name in fx[s] for s in ids)
+
+    if has("corners"):
+        corners = np.asarray([fx[s]["corners"] for s in ids])
+        for c in sorted(set(corners.tolist())):
+            add("corners", str(c), corners == c)
+    for name in ("lane_width", "teacher_noise_std"):
+        if not has(name):
+            continue
+        v = np.asarray([float(fx[s][name]) for s in ids])
+        edges = np.quantile(v, [1 / 3, 2 / 3])
+        bins = np.digitize(v, edges)
+        for b in range(3):
+            if np.any(bins == b):
+                add(name, f"{v[bins == b].min():.3g}-{v[bins == b].max():.3g}", bins == b)
+    for name in (c for c in CATEGORIES if has(c)):
+        v = np.asarray([str(fx[s][name]) for s in ids])
+        for c in sorted(set(v.tolist())):
+            add(name, c, v == c)
+    feats = [f for f in FACTORS if has(f)]
+    X = np.asarray([[float(fx[s][f]) for f in feats] for s in ids]).reshape(len(ids), -1)
+    sd = X.std(axis=0)
+    keep = sd > 0
+    Z = (X[:, keep] - X[:, keep].mean(axis=0)) / sd[keep]
+    fit = []
+    if Z.shape[1] and len(ids) > Z.shape[1] + 1 and 0 < y.sum() < len(y):
+        b, se = logistic_fit(Z, y)
+        names = ["intercept"] + [f for f, k in zip(feats, keep) if k]
+        fit = [dict(feature=n, coef=float(c), se=float(e), z=float(c / e))
+               for n, c, e in zip(names, b, se)]
+    return dict(claim=claim, n=len(ids), failures=int(y.sum()), strata=strata, fit=fit)
+
+
+def factors_markdown(f: dict) -> str:
+    """`failure_factors` as Markdown: the stratified rates, then the logistic fit."""
+    lines = [f"Failing the `{f['claim']}` claim: {f['failures']} of {f['n']} seeds.", "",
+             "| feature | value | seeds | failures | failure rate | 95% CI (Wilson) |",
+             "|---|---|---:|---:|---:|---|"]
+    for r in f["strata"]:
+        lines.append(f"| {r['feature']} | {r['value']} | {r['seeds']} | {r['failures']} | "
+                     f"{r['rate']:.2f} | [{r['lo']:.2f}, {r['hi']:.2f}] |")
+    if f["fit"]:
+        lines += ["", "Logistic fit of failure on the standardised features (coef: log-odds "
+                  "per standard deviation; ridge 0.01 on the slopes):", "",
+                  "| feature | coef | se | z |", "|---|---:|---:|---:|"]
+        for r in f["fit"]:
+            lines.append(f"| {r['feature']} | {r['coef']:.2f} | {r['se']:.2f} | "
+                         f"{r['z']:.2f} |")
+    return "\n".join(lines) + "\n"

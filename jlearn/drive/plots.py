@@ -5,6 +5,9 @@
   magenta, correction dashed black), as Figs. 7-9.
 - `steering`: steering over time, the teacher's (manual), LWPR's predicted
   and the executed command, with manual stretches shaded, as Fig. 10.
+- `events` and `animation`: a GIF of one seed around its release and each
+  intervention: the camera frame the learner saw, the top-down path with the
+  car, and the mode.
 """
 
 from __future__ import annotations
@@ -147,3 +150,102 @@ def distributions(cfg, rows, path):
         ax.grid(alpha=0.3, axis="y")
     axes[0, 0].set_title(f"per-seed metrics over {n_seeds} seed(s); bar = median", fontsize=9)
     return _save(fig, path)
+
+
+MODE_NAMES = {MANUAL: "teacher", AUTONOMOUS: "autonomous", CORRECTION: "correction"}
+
+
+def events(records, seed: int = 0, phases=None) -> list:
+    """[(phase, frame, what)] of one seed: the release in each phase (the first released
+    frame after a demonstration) and the start of every intervention (a switch into
+    correction), in driving order."""
+    out = []
+    for name in phases or list(records):
+        mode = np.asarray(records[name]["mode"][seed])
+        rel = np.asarray(records[name]["released"][seed]) if "released" in records[name] else None
+        if rel is not None and mode.size and mode[0] == MANUAL and rel.any():
+            out.append((name, int(np.argmax(rel)), "release"))
+        starts = np.flatnonzero((mode[1:] == CORRECTION) & (mode[:-1] != CORRECTION)) + 1
+        out += [(name, int(t), "intervention") for t in starts]
+    return out
+
+
+def animation(cfg, records, worlds, path, seed: int = 0, before_s: float = 1.0,
+              after_s: float = 2.0, stride: int = 6, max_events: int = 4, dpi: int = 48,
+              label: str | None = None):
+    """A GIF (matplotlib's PillowWriter) of the seed in row `seed` of records around `events` (at most max_events, the
+    first in driving order): per shown frame the camera image rendered from the recorded
+    pose (what the learner saw), the top-down lane (its edges) with the last 20 s of path
+    coloured by mode and the car, and the mode in the title. Frames from before_s to after_s seconds around
+    each event, every `stride`-th (30 Hz / 6: 5 frames a second, played at that rate); the
+    defaults keep a GIF under 1 MB (about 10 kB a frame, 16 frames an event).
+
+    records: {phase: {field: (seeds, T)}} with x, y, yaw, mode, released; worlds: {phase:
+    (scenario.World of this seed, track.Ground)} to render from and draw on; label: the
+    seed's name in the title (default: its row). Returns (path, number of frames)."""
+    import jax
+    import jax.numpy as jnp
+    from matplotlib.animation import PillowWriter
+
+    from jlearn.drive import camera
+
+    ev = events(records, seed, [p.name for p in cfg.phases])[:max_events]
+    if not ev:
+        ev = [(cfg.phases[0].name, 0, "start")]
+    rate = 1.0 / cfg.dt
+    shown = []
+    for name, t, what in ev:
+        n = records[name]["mode"].shape[1]
+        a, b = max(0, t - int(before_s * rate)), min(n, t + int(after_s * rate) + 1)
+        shown += [(name, i, what) for i in range(a, b, stride)]
+    render = {name: jax.jit(lambda p, w=w: camera.render(cfg.camera, w.image, w.meta, p,
+                                                         view=w.view))
+              for name, (w, _) in worlds.items()}
+    fig, (ax_cam, ax_top) = plt.subplots(1, 2, figsize=(6.4, 3.2), layout="constrained")
+    writer = PillowWriter(fps=rate / stride)
+    with writer.saving(fig, path, dpi):
+        cur = None
+        for name, i, what in shown:
+            rec = records[name]
+            x, y, yaw = (np.asarray(rec[k][seed], float) for k in ("x", "y", "yaw"))
+            mode = np.asarray(rec["mode"][seed])
+            if name != cur:
+                cur = name
+                g = worlds[name][1]
+                trk = worlds[name][0].trk
+                ax_top.cla()
+                pts, tan = np.asarray(trk.points, float), np.asarray(trk.tangents, float)
+                nrm = np.stack([-tan[:, 1], tan[:, 0]], axis=1) * float(trk.half_width)
+                for side in (1.0, -1.0):  # the lane's edges (a plain drawing: a small GIF)
+                    e = np.concatenate([pts + side * nrm, pts[:1] + side * nrm[:1]])
+                    ax_top.plot(e[:, 0], e[:, 1], color="0.6", lw=0.8, zorder=1)
+                ax_top.set_aspect("equal")
+                ax_top.set_xticks([])
+                ax_top.set_yticks([])
+                m = 2.0
+                ext = np.array(g.extent) + np.array([m, -m, m, -m])
+                ax_top.set_xlim(ext[0] - 0.3, ext[1] + 0.3)
+                ax_top.set_ylim(ext[2] - 0.3, ext[3] + 0.3)
+                lines = []
+            for ln in lines:
+                ln.remove()
+            lines = []
+            lo = max(0, i - int(20 * rate))  # the last 20 s of path
+            before = len(ax_top.lines)
+            draw_path(ax_top, x[lo:i + 1], y[lo:i + 1], mode[lo:i + 1])
+            lines += ax_top.lines[before:]
+            lines.append(ax_top.arrow(x[i], y[i], 0.35 * np.cos(yaw[i]), 0.35 * np.sin(yaw[i]),
+                                      width=0.06, color=STYLE[int(mode[i])]["color"], zorder=6))
+            img = np.asarray(render[name](jnp.asarray([x[i], y[i], yaw[i]], jnp.float32)))
+            ax_cam.cla()
+            ax_cam.imshow(img, cmap="gray", vmin=0, vmax=255)
+            ax_cam.set_xticks([])
+            ax_cam.set_yticks([])
+            ax_cam.set_title("camera (learner input)", fontsize=8)
+            md = int(mode[i])
+            ax_top.set_title(f"{name}, t = {i * cfg.dt:5.1f} s: {MODE_NAMES[md]}",
+                             fontsize=8, color=STYLE[md]["color"])
+            fig.suptitle(f"{label or f'seed {seed}'}: {what}", fontsize=9)
+            writer.grab_frame()
+    plt.close(fig)
+    return path, len(shown)

@@ -33,7 +33,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -41,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jlearn import gist as _gist
+from jlearn import lanes as _lanes
 from jlearn import learner as _learner
 from jlearn import lwpr, mlp, pca
 from jlearn.drive import camera, car, metrics, operator, teacher, track
@@ -176,7 +179,8 @@ class DriveConfig:
     from the data), `mlp` (the network's MLPConfig, `drive_mlp`: n_in, n_out
     set as LWPR's, norm_in and radius from the data), `pred_cutoff` (LWPR's
     prediction cutoff).
-    Operator and readiness: `operator`. Protocol: `phases`, `pca_laps`
+    Operator and readiness: `operator`. Protocol: `phases`, `laps_scale` (every
+    phase's laps times this: 0.5 for a quick look at the whole protocol), `pca_laps`
     (teacher laps per direction for the PCA basis), start pose jitter per
     seed (`start_s`, `jitter_s`, `jitter_lat`, `jitter_yaw`), `chunk`
     (frames per compiled scan).
@@ -200,6 +204,7 @@ class DriveConfig:
     world: _worlds.WorldRanges = dataclasses.field(default_factory=_worlds.WorldRanges)
     pred_cutoff: float = 0.001
     phases: tuple = CHAPTER_PHASES
+    laps_scale: float = 1.0
     start_s: float = 0.0
     jitter_s: float = 0.2
     jitter_lat: float = 0.02
@@ -266,6 +271,9 @@ class DriveConfig:
                 bad(name, "must be a finite number (>= 0 for a jitter)")
         if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
             bad("chunk", "must be an int >= 1")
+        if isinstance(self.laps_scale, bool) or not isinstance(self.laps_scale, (int, float)) \
+                or not (math.isfinite(self.laps_scale) and self.laps_scale > 0):
+            bad("laps_scale", "must be a number > 0")
         if self.random_worlds:
             for p in self.phases:
                 if p.look != "indoor":
@@ -291,6 +299,10 @@ class DriveConfig:
     def chapter(cls, **kw) -> "DriveConfig":
         """The chapter's variant: PCA to 256 dimensions (experiment=drive_chapter)."""
         return cls(**{"pca_dim": 256, **kw})
+
+    def phase_laps(self, ph: Phase) -> float:
+        """The laps phase `ph` drives: its own times laps_scale."""
+        return ph.laps * self.laps_scale
 
     def lap_frames(self, length: float, laps: float) -> int:
         """Frames for `laps` laps of a track `length` m long, rounded up to whole chunks."""
@@ -558,6 +570,31 @@ def run_chunk_worlds(cfg, lc, n, world, per, carry, demo_corners, learn):
     return jax.vmap(f)(world, carry)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def run_chunk_loop(cfg, lc, n, own_worlds, world, per, carry, demo_corners, learn):
+    """`n` frames of a batch of cars, each car in its own loop (`jax.lax.map` over the
+    cars, jlearn.lanes' "loop"): a car's learner update runs only on its training frames
+    and its Gist on its own frame, where lanes in lockstep compute both for every car.
+    own_worlds: world has a leading axis (one per car), else the cars share it."""
+    if own_worlds:
+        return jax.lax.map(lambda wc: _scan(cfg, lc, n, wc[0], per, wc[1], demo_corners,
+                                            learn), (world, carry))
+    return jax.lax.map(lambda cc: _scan(cfg, lc, n, world, per, cc, demo_corners, learn),
+                       carry)
+
+
+def _part(tree, i: int, size: int):
+    return jax.tree_util.tree_map(lambda a: a[i * size:(i + 1) * size], tree)
+
+
+def _pad_to(tree, total: int):
+    """Leading axis padded to `total` by repeating the last entry."""
+    def pad(a):
+        extra = total - a.shape[0]
+        return a if extra == 0 else jnp.concatenate([a, jnp.repeat(a[-1:], extra, axis=0)])
+    return jax.tree_util.tree_map(pad, tree)
+
+
 # --------------------------------------------------------------------------
 # Teacher laps and the frozen PCA basis
 # --------------------------------------------------------------------------
@@ -664,23 +701,75 @@ def _placement(prev: Phase | None, ph: Phase, cfg: DriveConfig) -> str:
     return "turn" if ph.direction != prev.direction else "continue"
 
 
-def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None):
+def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None,
+              lanes: str = "auto"):
     """Run one phase of `n` frames (default: ph.laps of world's track) in chunks;
     returns (carry, records {field: (B?, T)}). batched: False (one car), True
-    (cars sharing `world`) or "worlds" (world with a leading axis, one per car)."""
-    n = cfg.lap_frames(float(world.trk.length), ph.laps) if n is None else n
+    (cars sharing `world`) or "worlds" (world with a leading axis, one per car).
+    lanes (jlearn.lanes): how a batch advances, "vmap" (lockstep) or "loop" (each car
+    in its own loop; on a CPU the cars split into one group per core, each group's
+    chunks dispatched from a host thread of its own); "auto" loops on a single CPU
+    device. A car's numbers do not depend on its group or the mode beyond rounding."""
+    n = cfg.lap_frames(float(world.trk.length), cfg.phase_laps(ph)) if n is None else n
     demo = jnp.asarray(ph.demo_corners, jnp.int32)
     learn = jnp.asarray(ph.learn)
-    fn = run_chunk_worlds if batched == "worlds" else (run_chunk_batch if batched else run_chunk)
-    recs = []
+    chunks = n // cfg.chunk
+    own = batched == "worlds"
+    mode = _lanes.resolve(lanes, True) if batched else None
+    if not batched:
+        fn = run_chunk
+    elif mode == "vmap":
+        fn = run_chunk_worlds if own else run_chunk_batch
+    else:
+        def fn(c_, l_, n_, w, p, cc, d, le):
+            return run_chunk_loop(c_, l_, n_, own, w, p, cc, d, le)
+    B = jax.tree_util.tree_leaves(carry)[0].shape[0] if batched else 1
+    parts = _lanes.host_parts(mode, B) if mode == "loop" else 1
+    size = -(-B // parts)
+    if parts > 1:
+        carry = _pad_to(carry, size * parts)
+        if own:
+            world = _pad_to(world, size * parts)
+    groups = [(_part(world, i, size) if own else world, _part(carry, i, size))
+              for i in range(parts)] if parts > 1 else [(world, carry)]
     t0 = time.time()
-    for i in range(n // cfg.chunk):
-        carry, r = fn(cfg, lc, cfg.chunk, world, per, carry, demo, learn)
-        recs.append(jax.tree_util.tree_map(np.asarray, r))
-        if log is not None and (i + 1) % max(1, (n // cfg.chunk) // 4) == 0:
-            log(f"  {ph.name}: {(i + 1) * cfg.chunk}/{n} frames, {time.time() - t0:.0f} s")
+    done = [0] * parts
+    lock = threading.Lock()
+    x64 = bool(jax.config.jax_enable_x64)  # a thread-local setting: the workers take the caller's
+
+    def advance(i, w, c, k0):
+        with jax.enable_x64(x64):
+            return _advance(i, w, c, k0)
+
+    def _advance(i, w, c, k0):
+        recs = []
+        for k in range(k0, chunks):
+            c, r = fn(cfg, lc, cfg.chunk, w, per, c, demo, learn)
+            recs.append(jax.tree_util.tree_map(np.asarray, r))
+            with lock:
+                done[i] = k + 1
+                low = min(done)
+                if log is not None and i == 0 and (k + 1) % max(1, chunks // 4) == 0:
+                    log(f"  {ph.name}: {low * cfg.chunk}/{n} frames, {time.time() - t0:.0f} s")
+        return c, recs
+
+    if parts == 1:
+        outs = [advance(0, *groups[0], 0)]
+    else:
+        # the first chunk of group 0 compiles the program before the threads start
+        c0, r0 = fn(cfg, lc, cfg.chunk, groups[0][0], per, groups[0][1], demo, learn)
+        first = [jax.tree_util.tree_map(np.asarray, r0)]
+        starts = [(groups[0][0], c0, 1)] + [(w, c, 0) for w, c in groups[1:]]
+        with ThreadPoolExecutor(parts) as pool:
+            outs = list(pool.map(lambda a: advance(a[0], *a[1]), enumerate(starts)))
+        outs[0] = (outs[0][0], first + outs[0][1])
     axis = 1 if batched else 0
-    rec = {k: np.concatenate([r[k] for r in recs], axis=axis) for k in recs[0]}
+    recs = [{k: np.concatenate([r[k] for r in o[1]], axis=axis) for k in o[1][0]}
+            for o in outs]
+    rec = {k: np.concatenate([r[k] for r in recs], axis=0)[:B] for k in recs[0]} \
+        if parts > 1 else recs[0]
+    carry = outs[0][0] if parts == 1 else jax.tree_util.tree_map(
+        lambda *a: jnp.concatenate(a)[:B], *[o[0] for o in outs])
     return carry, rec
 
 
@@ -713,9 +802,11 @@ def training_length(cfg: DriveConfig) -> float:
     return float(track.build(track.layouts[cfg.layout]).length)
 
 
-def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_seed: int = 0):
+def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_seed: int = 0,
+                 lanes: str = "auto"):
     """The whole protocol: teacher laps -> PCA -> phases, for seeds first_seed,
-    ..., first_seed + seeds - 1. Returns a dict with 'phases' {name: records
+    ..., first_seed + seeds - 1; lanes: how several seeds advance (`run_phase`).
+    Returns a dict with 'phases' {name: records
     (seeds, T) per field}, 'starts' {name: Carry at the phase's first frame},
     'lwpr_cfg' (the fitted LWPRConfig), 'learner_cfg', 'learner_state' (at the
     end), 'perception', 'worlds', 'seed_ids', 'world_facts' (world="random":
@@ -724,6 +815,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
         raise ValueError(f"run_scenario: seeds must be an int >= 1, got {seeds!r}")
     if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
         raise ValueError(f"run_scenario: first_seed must be an int >= 0, got {first_seed!r}")
+    _lanes.check(lanes)
     key = jax.random.PRNGKey(0) if key is None else key
     log = log or (lambda *_: None)
     t_start = time.time()
@@ -776,8 +868,8 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
         carry = cb if batched else jax.tree_util.tree_map(lambda a: a[0], cb)
         starts[ph.name] = carry
         t = time.time()
-        n = cfg.lap_frames(n_fixed, ph.laps) if drawn else None
-        carry, rec = run_phase(cfg, lc, world, per, carry, ph, batched, log, n=n)
+        n = cfg.lap_frames(n_fixed, cfg.phase_laps(ph)) if drawn else None
+        carry, rec = run_phase(cfg, lc, world, per, carry, ph, batched, log, n=n, lanes=lanes)
         timing[ph.name] = time.time() - t
         if not batched:
             rec = {k: v[None] for k, v in rec.items()}
@@ -831,8 +923,9 @@ def phase_frames(cfg: DriveConfig) -> dict:
     """{phase: frames} the scenario records for each phase (its shapes, without running)."""
     if cfg.random_worlds:
         n = training_length(cfg)
-        return {ph.name: cfg.lap_frames(n, ph.laps) for ph in cfg.phases}
-    return {ph.name: cfg.lap_frames(float(track.build(_layout(cfg, ph)).length), ph.laps)
+        return {ph.name: cfg.lap_frames(n, cfg.phase_laps(ph)) for ph in cfg.phases}
+    return {ph.name: cfg.lap_frames(float(track.build(_layout(cfg, ph)).length),
+                                    cfg.phase_laps(ph))
             for ph in cfg.phases}
 
 
@@ -847,7 +940,7 @@ def lane_widths(cfg: DriveConfig, worlds: dict) -> dict:
 
 
 def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
-                   first_seed: int = 0) -> dict:
+                   first_seed: int = 0, lanes: str = "auto") -> dict:
     """Run the scenario; returns its frame records and metrics, writes nothing.
 
     'records' {phase: {field: (seeds, T)}}, 'rows' (per phase and seed), 'mean_rows'
@@ -855,7 +948,7 @@ def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
     'learner_cfg', 'seed_ids', 'world_facts', 'info' (PCA facts), 'timing',
     'frames' {phase: T}.
     """
-    res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed)
+    res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed, lanes=lanes)
     widths = lane_widths(cfg, res["worlds"])
     rows = phase_tables(cfg, res["phases"], widths, res["seed_ids"])
     return dict(records=res["phases"], rows=rows, mean_rows=mean_rows(rows, cfg),

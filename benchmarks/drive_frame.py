@@ -303,16 +303,17 @@ def main(a):
                      f"| {fps:.0f} |")
     if comp_rows:
         lines += ["", "Steps of one frame alone (one car, each jitted on its own; wall: the "
-                  "fastest call, CPU: the median; share: of the steps' wall sum, the update "
-                  "counted as on a manual frame):", "",
+                  "fastest call, CPU: the median process CPU time of a call; share: of the "
+                  "steps' CPU sum, the update counted as on a manual frame; on a loaded "
+                  "machine the CPU times are the steady ones):", "",
                   "| PCA dims | world | step | wall ms | CPU ms | share |",
                   "|---:|---|---|---:|---:|---:|"]
         total = {}
         for k, wname, name, wm, cm in comp_rows:
-            total[k] = total.get(k, 0.0) + wm
+            total[k] = total.get(k, 0.0) + cm
         for k, wname, name, wm, cm in comp_rows:
             lines.append(f"| {k} | {wname} | {name} | {wm:.3f} | {cm:.3f} | "
-                         f"{100 * wm / total[k]:.0f} % |")
+                         f"{100 * cm / total[k]:.0f} % |")
     if notes:
         lines += [""] + [f"- {n}" for n in notes]
     text = "\n".join(lines) + "\n"

@@ -304,12 +304,9 @@ BLOCK_PHASES = ("experiment.phases=[{name: cw, laps: 0.3, demo_corners: 1}, "
 def _seed_records(cfg, seed_ids):
     """Frame records in which each seed's frames depend on its id alone: seed s is released
     after 10 + 7 (s mod 5) frames; a correction starts in the markers phase of every third."""
-    frames = scenario.phase_frames(cfg)
-    recs = {}
+    recs, frames = _fake_records(cfg, len(seed_ids))
     for ph, n in frames.items():
-        rec = {f: np.zeros((len(seed_ids), n)) for f in results.DRIVE_FIELDS}
-        rec["mode"] = np.zeros((len(seed_ids), n), np.int32)
-        rec["released"] = np.zeros((len(seed_ids), n), bool)
+        rec = recs[ph]
         for i, s in enumerate(seed_ids):
             r = 10 + 7 * (s % 5) if ph == "cw" else 0
             rec["mode"][i, r:] = 1
@@ -319,7 +316,6 @@ def _seed_records(cfg, seed_ids):
             rec["progress"][i] = np.linspace(0, 0.3 + 0.01 * s, n)
             rec["corners"][i] = np.minimum(np.arange(n) // 8, 4)
             rec["cross_track"][i] = 0.01 * np.sin(np.arange(n) / (3.0 + s))
-        recs[ph] = rec
     return recs, frames
 
 

@@ -332,8 +332,9 @@ def failure_factors(rows, facts, claim: str = "cw") -> dict:
     (`claim_outcomes`): 'n', 'failures'; 'strata': rows (feature,
     value or bin, seeds, failures, rate, Wilson 95% CI) by corner count, by lane width and
     teacher noise in thirds of the seeds, and by each CATEGORIES look; 'fit': rows
-    (feature, coef, se, z) of `logistic_fit` of failure on the FACTORS, each standardised
-    (coef: change in log-odds per standard deviation)."""
+    (feature, coef, se, z) of `logistic_fit` of failure on the FACTORS and an indicator
+    of each level of the CATEGORIES but the commonest, each standardised (coef: change in
+    log-odds per standard deviation)."""
     seeds, ok, _, _ = claim_outcomes(rows)[claim]
     fail = {s: 1 - int(o) for s, o in zip(seeds, ok)}
     fx = {int(d["seed"]): d for d in facts if int(d["seed"]) in fail}
@@ -369,7 +370,14 @@ def failure_factors(rows, facts, claim: str = "cw") -> dict:
         for c in sorted(set(v.tolist())):
             add(name, c, v == c)
     feats = [f for f in FACTORS if has(f)]
-    X = np.asarray([[float(fx[s][f]) for f in feats] for s in ids]).reshape(len(ids), -1)
+    cols = [[float(fx[s][f]) for s in ids] for f in feats]
+    for name in (c for c in CATEGORIES if has(c)):  # indicators, the commonest level left out
+        v = [str(fx[s][name]) for s in ids]
+        levels = sorted(set(v), key=lambda c: (-v.count(c), c))
+        for c in levels[1:]:
+            feats.append(f"{name}={c}")
+            cols.append([float(x == c) for x in v])
+    X = np.asarray(cols, float).T.reshape(len(ids), -1)
     sd = X.std(axis=0)
     keep = sd > 0
     Z = (X[:, keep] - X[:, keep].mean(axis=0)) / sd[keep]
@@ -392,7 +400,8 @@ def factors_markdown(f: dict) -> str:
                      f"{r['rate']:.2f} | [{r['lo']:.2f}, {r['hi']:.2f}] |")
     if f["fit"]:
         lines += ["", "Logistic fit of failure on the standardised features (coef: log-odds "
-                  "per standard deviation; ridge 0.01 on the slopes):", "",
+                  "per standard deviation; `name=level`: an indicator against the commonest "
+                  "level; ridge 0.01 on the slopes):", "",
                   "| feature | coef | se | z |", "|---|---:|---:|---:|"]
         for r in f["fit"]:
             lines.append(f"| {r['feature']} | {r['coef']:.2f} | {r['se']:.2f} | "

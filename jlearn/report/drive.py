@@ -190,11 +190,11 @@ def combine(paths: Sequence[str], out_dir: str, n_boot: Optional[int] = None,
             put("factors.md", "\n".join(parts))
         lines = [f"# Seed blocks of this study ({len(jobs)} job(s), {len(seeds)} seeds)", "",
                  f"Command: `{cmd}`", "", "| job | seeds | wall s |", "|---|---|---:|"]
-        for (f, m), src in zip(jobs, srcs if len(srcs) == len(jobs) else [None] * len(jobs)):
+        for f, m in jobs:
             ids = m.get("seed_ids") or list(range(int(m["seeds"])))
             t = (m.get("timing") or {}).get("total", m.get("elapsed_s", float("nan")))
-            lines.append(f"| {src or os.path.dirname(f)} | {min(ids)}-{max(ids)} | "
-                         f"{float(t):.0f} |")
+            lines.append(f"| {os.path.basename(os.path.dirname(os.path.abspath(f)))} | "
+                         f"{min(ids)}-{max(ids)} | {float(t):.0f} |")
         put("blocks.md", "\n".join(lines) + "\n")
         plots.distributions(cfg, rows, os.path.join(tmp, "distributions.png"))
         out["distributions.png"] = "distributions.png"

@@ -47,7 +47,7 @@ def _args(argv=None):
                     help="Gist sample steps per scale, e.g. 2,2,4,4; 'none' for every pixel "
                          "(default: DriveConfig's)")
     ap.add_argument("--lanes", choices=("auto", "vmap", "loop"), default="auto",
-                    help="how a batch of cars advances (scenario.run_phase, jlearn.lanes): "
+                    help="how a batch of cars advances (scenario.run_phase, jlearn.runner.lanes): "
                          "auto loops on a CPU, one group of cars per core")
     ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
     ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")

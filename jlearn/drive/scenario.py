@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jlearn import gist as _gist
-from jlearn import lanes as _lanes
+from jlearn.runner import lanes as _lanes
 from jlearn import learner as _learner
 from jlearn import lwpr, mlp, pca
 from jlearn.drive import camera, car, metrics, operator, teacher, track
@@ -573,7 +573,7 @@ def run_chunk_worlds(cfg, lc, n, world, per, carry, demo_corners, learn):
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def run_chunk_loop(cfg, lc, n, own_worlds, world, per, carry, demo_corners, learn):
     """`n` frames of a batch of cars, each car in its own loop (`jax.lax.map` over the
-    cars, jlearn.lanes' "loop"): a car's learner update runs only on its training frames
+    cars, jlearn.runner.lanes' "loop"): a car's learner update runs only on its training frames
     and its Gist on its own frame, where lanes in lockstep compute both for every car.
     own_worlds: world has a leading axis (one per car), else the cars share it."""
     if own_worlds:
@@ -706,7 +706,7 @@ def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None,
     """Run one phase of `n` frames (default: ph.laps of world's track) in chunks;
     returns (carry, records {field: (B?, T)}). batched: False (one car), True
     (cars sharing `world`) or "worlds" (world with a leading axis, one per car).
-    lanes (jlearn.lanes): how a batch advances, "vmap" (lockstep) or "loop" (each car
+    lanes (jlearn.runner.lanes): how a batch advances, "vmap" (lockstep) or "loop" (each car
     in its own loop; on a CPU the cars split into one group per core, each group's
     chunks dispatched from a host thread of its own); "auto" loops on a single CPU
     device. A car's numbers do not depend on its group or the mode beyond rounding."""

@@ -358,6 +358,13 @@ def test_seed_blocks_combine_into_the_one_job_table(tmp_path, monkeypatch):
     assert "0.6" in claims  # markers: seeds 0 and 3 of 0-4 intervene, 3 of 5 clean
     blk = (tmp_path / "report" / "blocks.md").read_text()
     assert "| 0-1 |" in blk and "| 2-4 |" in blk
+    # jlearn-report on the sweep folder combines its blocks the same way
+    from jlearn import report as jreport
+    jreport.main([str(tmp_path / "sweep"), "--out", str(tmp_path / "cli"), "--n-boot", "500"])
+    for f in ("claims.csv", "metrics.csv", "worlds.csv"):
+        assert (tmp_path / "cli" / f).read_text() == (tmp_path / "report" / f).read_text(), f
+    claims_table = (tmp_path / "report" / "claims.md").read_text().split("\n", 1)[1].strip()
+    assert claims_table in (tmp_path / "cli" / "report.md").read_text()
     # a block of another config, or a seed in two blocks, is refused by name
     other = str(tmp_path / "sweep" / "other")
     app.run_drive(_compose([*base, "experiment.first_seed=4", "experiment.seeds=1"]), other)

@@ -641,8 +641,9 @@ def report(paths: Sequence[str], out_dir: str, last_n: int = stats.LAST_N,
            command: Optional[str] = None) -> Dict[str, str]:
     """The report of the jobs of `paths`, whichever experiment they ran (their metadata says):
     planar reaching and its learners (`build`), poses (`pose.build`) or driving
-    (`build_drive`). One experiment per report: paths holding several are an error naming
-    what each holds."""
+    (`build_drive`; the seed blocks of one driving study, jobs of one config and disjoint
+    seeds, are combined into one claims table: jlearn.report.drive.combine). One experiment
+    per report: paths holding several are an error naming what each holds."""
     check_numbers(last_n, n_boot)
     check_out(out_dir)
     files = find_results(paths)
@@ -660,6 +661,15 @@ def report(paths: Sequence[str], out_dir: str, last_n: int = stats.LAST_N,
 
         return pose.build(files, out_dir, last_n=last_n, n_boot=n_boot, plots=plots,
                           command=command)
+    from jlearn.report import drive
+
+    if len(files) > 1:
+        try:
+            drive.load_blocks(files)
+        except results.ResultsError:
+            pass  # jobs of different settings (or overlapping seeds): a report per job
+        else:  # seed blocks of one study: one claims table over all their seeds
+            return drive.combine(files, out_dir, n_boot=n_boot, command=command)
     return build_drive(files, out_dir, plots=plots, command=command)
 
 

@@ -151,8 +151,8 @@ def combine(paths: Sequence[str], out_dir: str, n_boot: Optional[int] = None,
     claims.md / claims.csv (over every seed), metrics.md / metrics.csv (per phase and seed,
     and the mean over seeds), worlds.csv and factors.md (world="random": the drawn worlds'
     facts, and which of them go with failing each claim, `metrics.failure_factors`),
-    blocks.md (which job holds which seeds, with its time), distributions.png.
-    Returns {name: path}."""
+    blocks.md (which job holds which seeds, with its time), distributions.png, and report.md
+    (claims, factors and blocks on one page). Returns {name: path}."""
     from jlearn import report
     from jlearn.drive import metrics, plots, scenario
 
@@ -198,6 +198,9 @@ def combine(paths: Sequence[str], out_dir: str, n_boot: Optional[int] = None,
         put("blocks.md", "\n".join(lines) + "\n")
         plots.distributions(cfg, rows, os.path.join(tmp, "distributions.png"))
         out["distributions.png"] = "distributions.png"
+        parts = [open(os.path.join(tmp, n)).read().rstrip() for n in
+                 ("claims.md", "factors.md", "blocks.md") if n in out]
+        put("report.md", "\n\n".join(parts + ["![distributions](distributions.png)"]) + "\n")
         return list(out)
 
     return report.write_atomically(out_dir, write, [f for f, _ in jobs])

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from jlearn import reach
+from jlearn import reach, runner
 
 CFG = dict(method="lm", n_per_cluster=2, max_moves=20)  # sharding is method-independent
 SIGMAS = (0.01, 0.05)
@@ -22,11 +22,11 @@ SCRIPT = textwrap.dedent(f"""
     import jax
     import numpy as np
     from jax.sharding import NamedSharding
-    from jlearn import reach
+    from jlearn import reach, runner
     assert jax.local_device_count() == 4, jax.local_devices()
     cfg = reach.ReachConfig(**{CFG!r})
     keys = jax.random.split(jax.random.PRNGKey(0), {N_RUNS})
-    k, s, R = reach.place(keys, {SIGMAS!r})
+    k, s, R = runner.place(keys, {SIGMAS!r})
     assert R == {N_RUNS} and k.shape[0] == 4
     assert isinstance(k.sharding, NamedSharding) and len(k.sharding.device_set) == 4
     assert s.sharding.is_fully_replicated
@@ -45,7 +45,7 @@ def test_sharded_equals_single_device():
     out = json.loads(p.stdout.strip().splitlines()[-1])
     cfg = reach.ReachConfig(**CFG)
     assert jax.local_device_count() == 1
-    k, _, R = reach.place(jax.random.split(jax.random.PRNGKey(0), N_RUNS), SIGMAS)
+    k, _, R = runner.place(jax.random.split(jax.random.PRNGKey(0), N_RUNS), SIGMAS)
     assert k.shape[0] == N_RUNS == R  # one device: nothing padded or sharded
     single = reach.run_batch(cfg, jax.random.split(jax.random.PRNGKey(0), N_RUNS), SIGMAS)
     for name in ("sharded",):

@@ -438,13 +438,19 @@ def _sequential(cfg: GistConfig):
     return one
 
 
+def _prepared(cfg: GistConfig, x):
+    """One image resized, normalised where cfg says, and prefiltered: what both Gist paths
+    take their spectrum of."""
+    x = _resize(cfg, x)
+    if cfg.normalize:
+        x = _normalize(x)
+    return prefilter(cfg, x)
+
+
 def _gist(cfg: GistConfig, x):
     """``gist`` of one (H, W) image."""
     dtype = _float_dtype(x)
-    x = _resize(cfg, x.astype(dtype))
-    if cfg.normalize:
-        x = _normalize(x)
-    x = prefilter(cfg, x)
+    x = _prepared(cfg, x.astype(dtype))
     p, s, n, c = cfg.pad, cfg.image_size, cfg.fft_size, cfg.filter_chunk
     x = jnp.pad(x, p, mode="symmetric")
     spec = jnp.fft.fft2(x)
@@ -490,10 +496,7 @@ def _gist_sampled(cfg: GistConfig, x):
     runs 3x slower on a CPU core). Channels: ``sampled_pooling_weights``.
     """
     dtype = _float_dtype(x)
-    x = _resize(cfg, x.astype(dtype))
-    if cfg.normalize:
-        x = _normalize(x)
-    x = prefilter(cfg, x)
+    x = _prepared(cfg, x.astype(dtype))
     p, s, n, no = cfg.pad, cfg.image_size, cfg.fft_size, cfg.n_orientations
     spec = jnp.fft.fft2(jnp.pad(x, p, mode="symmetric"))
     bank = filter_bank(cfg).reshape(cfg.n_scales, no, n, n)

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jlearn.pytrees import register_state
+
 __all__ = ["MLPConfig", "MLPState", "init", "update", "predict", "jacobian",
            "readiness", "log_readiness", "size", "overflow"]
 
@@ -152,13 +154,7 @@ class MLPState(NamedTuple):
     config: MLPConfig | None = None
 
 
-jax.tree_util.register_pytree_with_keys(
-    MLPState,
-    lambda s: (tuple((jax.tree_util.GetAttrKey(k), getattr(s, k))
-                     for k in MLPState._fields[:-1]), s.config),
-    lambda cfg, children: MLPState(*children, config=cfg),
-    flatten_func=lambda s: (tuple(s[:-1]), s.config),
-)
+register_state(MLPState)
 
 
 def _check_state(fn: str, cfg: MLPConfig, state) -> None:

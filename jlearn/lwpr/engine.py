@@ -26,6 +26,7 @@ import numpy as np
 from jlearn.lwpr import rule, slots
 from jlearn.lwpr.config import LWPRConfig
 from jlearn.lwpr.rule import RFState
+from jlearn.pytrees import register_state
 
 BATCH_POOLS = ("auto", "joined", "separate")  # how a vmapped batch gathers its RFs
 
@@ -110,19 +111,6 @@ class LWPRState(NamedTuple):
     def counters(self) -> tuple:
         return (self.n_overflow, self.n_proj_overflow, self.n_pruned, self.n_skipped,
                 self.n_updates)
-
-
-def register_state(cls):
-    """Register a NamedTuple state whose last field is ``config`` as a pytree
-    with the config as static metadata (not a leaf)."""
-    jax.tree_util.register_pytree_with_keys(
-        cls,
-        lambda s: (tuple((jax.tree_util.GetAttrKey(k), getattr(s, k))
-                         for k in cls._fields[:-1]), s.config),
-        lambda cfg, children: cls(*children, config=cfg),
-        flatten_func=lambda s: (tuple(s[:-1]), s.config),
-    )
-    return cls
 
 
 register_state(LWPRState)

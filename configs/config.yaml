@@ -85,6 +85,11 @@ hydra:
       a CPU, the loops split over its cores (one host thread each), and runs lockstep
       elsewhere (jlearn.runner.lanes).
 
+      Kernel: the LWPR learner learns, predicts and differentiates through the fused
+      per-sample kernel (kernel=fused, default: C++ on a CPU, Pallas on a GPU, lwpr's XLA
+      path where neither builds) or lwpr's XLA path (kernel=xla); the numbers agree up to
+      rounding, which a closed loop can amplify, so kernel is part of a job's identity.
+
       Progress bars (jobs, targets) are drawn where stderr is a terminal, unless
       progress=false; a redirected log gets none.
 

@@ -21,13 +21,14 @@ __all__ = ["DAMPINGS", "JACOBIANS", "LEARNERS", "METHODS", "PRECISIONS", "SHARED
            "run", "run_batch"]
 
 
-def run(cfg: ReachConfig, key, sigma) -> ReachResult:
+def run(cfg: ReachConfig, key, sigma, fused: bool = True) -> ReachResult:
     """One run: per-target arrays in visiting order (jlearn.runner.run)."""
-    return runner.run(Reach(cfg), key, sigma)
+    return runner.run(Reach(cfg), key, sigma, fused)
 
 
 def run_batch(cfg: ReachConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
               shard="auto", devices=None, chunk: int = runner.CHUNK_MOVES,
-              lanes: str = "auto") -> ReachResult:
+              lanes: str = "auto", fused: bool = True) -> ReachResult:
     """Runs for every (sigma, key), leading axes (S, R), on the host (jlearn.runner.run_batch)."""
-    return runner.run_batch(Reach(cfg), keys, sigmas, progress, shard, devices, chunk, lanes)
+    return runner.run_batch(Reach(cfg), keys, sigmas, progress, shard, devices, chunk, lanes,
+                            fused)

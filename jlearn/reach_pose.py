@@ -23,15 +23,16 @@ def _check_cfg(cfg):
         raise ValueError(f"cfg={cfg!r}: must be a reach_pose.PoseConfig")
 
 
-def run(cfg: PoseConfig, key, sigma) -> PoseResult:
+def run(cfg: PoseConfig, key, sigma, fused: bool = True) -> PoseResult:
     """One run: per-target arrays in visiting order (jlearn.runner.run)."""
     _check_cfg(cfg)
-    return runner.run(Reach(cfg), key, sigma)
+    return runner.run(Reach(cfg), key, sigma, fused)
 
 
 def run_batch(cfg: PoseConfig, keys, sigmas, progress: Callable[[int, int], None] | None = None,
               chunk: int = runner.CHUNK_MOVES, lanes: str = "auto", shard="auto",
-              devices=None) -> PoseResult:
+              devices=None, fused: bool = True) -> PoseResult:
     """Runs for every (sigma, key), leading axes (S, R), on the host (jlearn.runner.run_batch)."""
     _check_cfg(cfg)
-    return runner.run_batch(Reach(cfg), keys, sigmas, progress, shard, devices, chunk, lanes)
+    return runner.run_batch(Reach(cfg), keys, sigmas, progress, shard, devices, chunk, lanes,
+                            fused)

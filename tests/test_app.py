@@ -348,7 +348,7 @@ def test_signature_is_config_and_code(monkeypatch):
                                    "jax.cache_dir=/elsewhere", "sweep_name=other",
                                    "out=/tmp/x"])) == s
     for o in ("experiment.tol=0.2", "method=naive", "arm.wrap=first", "lwpr.init_D=800",
-              "experiment.precision=float32"):
+              "experiment.precision=float32", "kernel=xla"):
         assert app.signature(_compose([o])) != s, o
     monkeypatch.setattr(app.identity, "code_hash", lambda kind, arm=None: "edited")
     assert app.signature(_compose()) != s
@@ -383,7 +383,7 @@ def fake_arrays(S, R, T, max_moves, tol, seed=0):
 def fake_batch(monkeypatch):
     calls = []
 
-    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto"):
+    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto", fused=True):
         calls.append(cfg)
         a = fake_arrays(len(sigmas), len(keys), cfg.n_targets, cfg.max_moves, cfg.tol,
                         seed=len(calls))
@@ -402,7 +402,7 @@ def test_progress_bars_only_on_a_terminal(tmp_path, monkeypatch, tty, progress, 
 
     callbacks = []
 
-    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto"):
+    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto", fused=True):
         callbacks.append(progress)
         if progress is not None:
             progress(1, cfg.n_targets)
@@ -745,6 +745,27 @@ def test_lanes_value_is_checked_with_the_config():
     app.validate(_compose(["lanes=loop"]))
     with pytest.raises(app.ConfigError, match="lanes must be one of"):
         app.validate(_compose(["lanes=lockstep"]))
+
+
+def test_kernel_value_is_checked_and_reaches_the_runner(tmp_path, monkeypatch):
+    """kernel=xla reaches run_batch as fused=False (the default kernel=fused as True) and is
+    recorded in the job's metadata; another value is a config error."""
+    with pytest.raises(app.ConfigError, match="kernel must be one of.*'cxx'"):
+        app.validate(_compose(["kernel=cxx"]))
+    seen = []
+
+    def run_batch(cfg, keys, sigmas, progress=None, lanes="auto", fused=True):
+        seen.append(fused)
+        return reach.ReachResult(**fake_arrays(len(sigmas), len(keys), cfg.n_targets,
+                                               cfg.max_moves, cfg.tol))
+
+    monkeypatch.setattr(reach, "run_batch", run_batch)
+    for kernel, fused in (("xla", False), ("fused", True)):
+        out = tmp_path / kernel
+        app.run_reach(_compose([*TINY, "method=naive", f"kernel={kernel}"]), str(out))
+        assert seen[-1] is fused
+        _, meta = results.load(str(out / "results.npz"))
+        assert meta["kernel"] == kernel
 
 
 def test_duplicate_noise_labels_are_rejected_before_anything_runs():

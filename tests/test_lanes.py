@@ -112,10 +112,14 @@ def test_advance_runs_each_lane_and_starts_only_where_a_target_ended(mode):
 
 
 def test_execution_per_mode():
-    assert runner.execution("loop") == lwpr.Execution(learn_chunk=8, chunk_buckets=1)
-    assert runner.execution("vmap") == lwpr.Execution(learn_chunk=0)
+    assert runner.execution("loop") == lwpr.Execution(learn_chunk=8, chunk_buckets=1, fused=True)
+    assert runner.execution("vmap") == lwpr.Execution(learn_chunk=0, fused=True)
+    assert runner.execution("loop", fused=False) == lwpr.Execution(learn_chunk=8, chunk_buckets=1)
+    assert runner.execution("vmap", fused=False) == lwpr.Execution(learn_chunk=0)
     with pytest.raises(ValueError, match="mode='auto'"):
         runner.execution("auto")
+    with pytest.raises(ValueError, match="fused='yes'"):
+        runner.execution("loop", fused="yes")
 
 
 def test_drive_splits_runs_into_host_threads_with_equal_results():

@@ -51,6 +51,7 @@ def signature(cfg: DictConfig) -> Dict[str, Any]:
         "name") == "drive" else (
         "experiment", "method", "arm", "learner", "lwpr", "mlp", "noise")
     sig = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in nodes if k in c}
+    sig["kernel"] = c.get("kernel", "fused")  # the LWPR execution: the same numbers up to rounding
     arm = c.get("arm", {}).get("name") if isinstance(c.get("arm"), dict) else None
     sig["code"] = code_hash(experiment_kind(cfg), arm)
     return json.loads(json.dumps(sig, default=str))

@@ -187,7 +187,7 @@ def _run_batched(run_batch, cfg: DictConfig, ecfg, label: str):
     bar, progress = _progress_bar(f"{label} targets", shown)
     t0 = time.time()
     res = run_batch(ecfg, keys, sigmas, progress=progress if shown else None,
-                    lanes=cfg.lanes)
+                    lanes=cfg.lanes, fused=cfg.kernel == "fused")
     arrays = {k: np.asarray(v) for k, v in res._asdict().items()}
     elapsed = time.time() - t0
     bar.close()
@@ -218,7 +218,7 @@ def run_reach(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "run_ids": ids.tolist(), "seed": int(e.seed), "max_moves": int(rcfg.max_moves),
         "tol": float(rcfg.tol), "n_targets": expect["T"], "max_rfs": int(rcfg.lwpr.max_rfs),
         "signature": sig, "config": _asdict(rcfg), "elapsed_s": elapsed,
-        "lanes": lanes_mode(cfg.lanes, rcfg.learns),
+        "lanes": lanes_mode(cfg.lanes, rcfg.learns), "kernel": cfg.kernel,
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "xla_preallocate": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE"),
@@ -290,6 +290,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "tol": expect["tol"], "tol_angle": expect["tol_angle"],
         "oracle_iterations": expect["oracle_iterations"], "signature": sig,
         "config": _asdict(pcfg), "elapsed_s": elapsed, "lanes": lanes_mode(cfg.lanes, pcfg.learns),
+        "kernel": cfg.kernel,
         "xla_flags": os.environ.get("XLA_FLAGS"), "jax_version": jax.__version__,
         "backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),

@@ -332,9 +332,15 @@ class JLearnConf:
     out: str = "outputs/${experiment.name}/${sweep_name}"  # where the jobs and report go
     progress: bool = True  # progress bars, drawn only where stderr is a terminal
     lanes: str = "auto"  # how a job's runs advance: auto | vmap | loop (jlearn.runner.lanes)
+    kernel: str = "fused"  # the LWPR learner's execution: fused (per-sample kernel) | xla
     resume: bool = True  # skip a job whose results (same config and code) pass the checks
     lock_timeout: float = -1.0  # seconds to wait for a job folder another process holds; -1: wait
 
+
+
+# The LWPR learner's execution (the `kernel` key): the fused per-sample kernel or lwpr's XLA
+# path (jlearn.runner.EXECUTION, XLA_EXECUTION); equal up to rounding.
+KERNELS = ("fused", "xla")
 
 
 def register_configs() -> None:
@@ -411,6 +417,7 @@ def validate(cfg: DictConfig) -> None:
     from jlearn.runner import lanes as lanes_lib
 
     _check(cfg.lanes in lanes_lib.LANES, "lanes", cfg.lanes, f"one of {lanes_lib.LANES}")
+    _check(cfg.kernel in KERNELS, "kernel", cfg.kernel, f"one of {KERNELS}")
     _check(cfg.lock_timeout == -1 or cfg.lock_timeout >= 0, "lock_timeout", cfg.lock_timeout,
            "-1 (wait for the lock) or seconds >= 0")
     for (k, node), extras in EXTRAS.items():

@@ -3,8 +3,8 @@ advanced in lockstep or one loop per run (jlearn.runner.lanes), driven from host
 chunks with progress, sharded over devices, the shared programs of variants kept on disk
 (jlearn.programs), and the learner's execution chosen to match."""
 
-from jlearn.runner.runs import (CHUNK_MOVES, EXECUTION, Batch, check_sigma, execution, place, run,
-                               run_batch)
+from jlearn.runner.runs import (CHUNK_MOVES, EXECUTION, XLA_EXECUTION, Batch, check_sigma,
+                                execution, place, run, run_batch)
 
-__all__ = ["CHUNK_MOVES", "EXECUTION", "Batch", "check_sigma", "execution", "place", "run",
-           "run_batch"]
+__all__ = ["CHUNK_MOVES", "EXECUTION", "XLA_EXECUTION", "Batch", "check_sigma", "execution",
+           "place", "run", "run_batch"]

@@ -13,6 +13,7 @@ Everything runs in the protocol's precision (`Reach.scope`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -27,28 +28,38 @@ from jlearn.runner import lanes as lanes_lib
 
 CHUNK_MOVES = 256  # steps of every lane per compiled chunk of run_batch
 
-# The LWPR execution of a run per way of advancing. Looped, the gathered update (the RFs
-# that take part in a sample, 8 slots a round, since a handful do) halved the run time of
-# the learning pose batches and cut the planar sweep's by a third, for a few seconds more
-# compilation (results/bench/reach_sweep_cpu.md, reach_pose_sweep_cpu.md); lanes in
-# lockstep compute every slot, which keeps the lanes' work the same shape. Results do not
-# depend on it beyond rounding.
-EXECUTION = {"loop": lwpr.Execution(learn_chunk=8, chunk_buckets=1),
-             "vmap": lwpr.Execution(learn_chunk=0)}
+# The LWPR execution of a run per way of advancing. The fused per-sample kernel
+# (lwpr.fused.update: the model kept in the kernel's layout between calls; C++ on a CPU,
+# Pallas on a GPU, lwpr's XLA path where neither builds) learns, predicts and
+# differentiates the reach model in one call each: the planar learning sweep runs in about
+# half the time of the XLA path (results/bench/reach_sweep_cpu.md). The XLA settings stay
+# for machines without the kernel and for comparison (XLA_EXECUTION): looped, the gathered
+# update (the RFs that take part in a sample, 8 slots a round); in lockstep every slot, which
+# keeps the lanes' work the same shape. Results do not depend on the execution beyond
+# rounding; in a closed loop a rounding difference can flip a decision, so the learning
+# variants agree with the XLA path in distribution (benchmarks/reach_sweep.py --fused-check).
+XLA_EXECUTION = {"loop": lwpr.Execution(learn_chunk=8, chunk_buckets=1),
+                 "vmap": lwpr.Execution(learn_chunk=0)}
+EXECUTION = {m: dataclasses.replace(e, fused=True) for m, e in XLA_EXECUTION.items()}
 
 
-def execution(mode: str) -> lwpr.Execution:
-    """The LWPR execution of a run advanced in `mode` ("loop" or "vmap")."""
-    if mode not in EXECUTION:
+def execution(mode: str, fused: bool = True) -> lwpr.Execution:
+    """The LWPR execution of a run advanced in `mode` ("loop" or "vmap"): the fused kernel's
+    (EXECUTION) or, fused=False, lwpr's XLA path (XLA_EXECUTION)."""
+    if not isinstance(fused, (bool, np.bool_)):
+        raise ValueError(f"fused={fused!r}: expected True (the fused LWPR kernel) or False "
+                         "(lwpr's XLA path)")
+    table = EXECUTION if fused else XLA_EXECUTION
+    if mode not in table:
         raise ValueError(f"mode={mode!r}: expected 'loop' or 'vmap' (resolve 'auto' first)")
-    return EXECUTION[mode]
+    return table[mode]
 
 
-def _program(protocol, mode: str):
+def _program(protocol, mode: str, fused: bool = True):
     """(protocol, variant) that a run advancing in `mode` is compiled and called with: the
     learner executing as `execution(mode)`; looped, the shared program of its variant
     family and the traced variant index (None: its own program)."""
-    p = protocol.executing(execution(mode))
+    p = protocol.executing(execution(mode, fused))
     return p.family() if mode == "loop" else (p, None)
 
 
@@ -69,11 +80,12 @@ def _run_jit(p, key, sigma, variant=None):
     return p.result(s, key)
 
 
-def run(protocol, key, sigma):
-    """One run of the protocol for (key, sigma), in its own compiled loop and precision."""
+def run(protocol, key, sigma, fused: bool = True):
+    """One run of the protocol for (key, sigma), in its own compiled loop and precision
+    (fused: the learner through the fused LWPR kernel, else lwpr's XLA path)."""
     check_sigma(sigma)
     with protocol.scope():
-        p, variant = _program(protocol, mode="loop")
+        p, variant = _program(protocol, "loop", fused)
         return _run_jit(p, key, sigma, variant)
 
 
@@ -136,12 +148,14 @@ def check_chunk(chunk):
 class Batch:
     """A protocol's runs for every (sigma, key), placed and planned as `run_batch` runs them:
     the lanes' mode, the program (shared or its own) and its variant, the groups of runs
-    driven from host threads (`parts`: None as run_batch chooses). `compile()` compiles the
+    driven from host threads (`parts`: None as run_batch chooses), the LWPR execution
+    (`fused`: the fused kernel, else lwpr's XLA path). `compile()` compiles the
     programs ahead of time (timing compilation apart from running); `run()` drives them."""
 
     def __init__(self, protocol, keys, sigmas, shard="auto", devices=None, lanes: str = "auto",
-                 parts: int | None = None):
+                 parts: int | None = None, fused: bool = True):
         lanes_lib.check(lanes)
+        execution("loop", fused)  # checks fused before anything compiles
         check_sigma(sigmas)
         with protocol.scope():
             keys, sigmas, self.R = place(keys, sigmas, shard, devices)
@@ -149,7 +163,7 @@ class Batch:
                 keys, sigmas = jax.device_put(keys, devices[0]), jax.device_put(sigmas, devices[0])
             n_dev = len(keys.sharding.device_set) if hasattr(keys, "sharding") else 1
             self.mode = lanes_lib.resolve(lanes, protocol.learns, n_dev)
-            self.protocol, self.variant = _program(protocol, self.mode)
+            self.protocol, self.variant = _program(protocol, self.mode, fused)
         self.keys, self.sigmas = keys, sigmas
         auto = lanes_lib.host_parts(self.mode, self.R, n_dev)
         self.parts = auto if parts is None else (min(int(parts), self.R) if self.mode == "loop" else 1)
@@ -181,7 +195,8 @@ class Batch:
 
 
 def run_batch(protocol, keys, sigmas, progress: Callable[[int, int], None] | None = None,
-              shard="auto", devices=None, chunk: int = CHUNK_MOVES, lanes: str = "auto"):
+              shard="auto", devices=None, chunk: int = CHUNK_MOVES, lanes: str = "auto",
+              fused: bool = True):
     """Runs for every (sigma, key): the protocol's result with leading axes (S, R), on the
     host.
 
@@ -197,7 +212,8 @@ def run_batch(protocol, keys, sigmas, progress: Callable[[int, int], None] | Non
     over a 1-D mesh: R is padded to a multiple of the device count, keys are sharded,
     sigmas replicated, and the results gathered and stripped. lanes: how the lanes
     advance, "vmap" (lockstep), "loop" (one loop per lane) or "auto" (loop for the learning
-    methods on a single CPU device; jlearn.runner.lanes).
+    methods on a single CPU device; jlearn.runner.lanes). fused: the learner through the
+    fused LWPR kernel (EXECUTION), else lwpr's XLA path (XLA_EXECUTION).
     """
     check_chunk(chunk)
-    return Batch(protocol, keys, sigmas, shard, devices, lanes).run(chunk, progress)
+    return Batch(protocol, keys, sigmas, shard, devices, lanes, fused=fused).run(chunk, progress)

@@ -372,8 +372,8 @@ SIGMAS = (0.005, 0.03)
 def learnt(request):
     method, jk = request.param
     cfg = reach.ReachConfig(method=method, jacobian=jk, **SMALL)
-    # lockstep lanes: the program the golden file was recorded with
-    return cfg, reach.run_batch(cfg, KEYS, SIGMAS, lanes="vmap")
+    # lockstep lanes on lwpr's XLA path: the program the golden file was recorded with
+    return cfg, reach.run_batch(cfg, KEYS, SIGMAS, lanes="vmap", fused=False)
 
 
 def test_batch_shapes_and_invariants(learnt):

@@ -60,25 +60,25 @@ def nudge(tree, v):
 
 
 def protocol_parts(cfg, sigma):
-    """(init(key) -> state, step(state) -> state, ascend(model, x)) of one looped run of cfg,
-    through the protocol object where the tree has one (jlearn.protocols), else through the
-    module functions of the trees before it."""
+    """(learner config, init(key) -> state, step(state) -> state, ascend(model, x)) of one
+    looped run of cfg, the learner executing as the runner runs it, through the protocol
+    object where the tree has one (jlearn.protocols), else through the module functions of
+    the trees before it."""
     try:
         from jlearn import runner
         from jlearn.protocols import reach as protocol
     except ImportError:
         mod = importlib.import_module(type(cfg).__module__)
-        return (lambda k: mod._init(cfg, k, sigma), lambda s: mod._step(cfg, s),
-                lambda m, x: mod.ascend(cfg, m, x))
+        return (cfg.learner_config(), lambda k: mod._init(cfg, k, sigma),
+                lambda s: mod._step(cfg, s), lambda m, x: mod.ascend(cfg, m, x))
     p = protocol.Reach(cfg, runner.execution("loop"))
-    return (lambda k: p.init(k, sigma), p.step,
+    return (p.learner(), lambda k: p.init(k, sigma), p.step,
             lambda m, x: protocol.ascend(cfg, p.learner(), m, x))
 
 
 def profile(name, cfg, arm, q0, x_of, sigma, iters, train):
     """Rows (experiment, part, us) for one experiment."""
-    lc = cfg.learner_config()
-    init, step, ascend = protocol_parts(cfg, sigma)
+    lc, init, step, ascend = protocol_parts(cfg, sigma)
     key = jax.random.PRNGKey(0)
     n = arm.n_joints
     qs = jnp.asarray(q0) + 0.3 * jax.random.uniform(key, (train, n), minval=-1, maxval=1)

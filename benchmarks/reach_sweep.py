@@ -17,6 +17,13 @@ Modes (combinable):
 one loop per lane (jlearn.runner.lanes; run_batch's "auto" picks per backend and method).
 --threads 1,auto times looped lanes driven from one host thread and from one per core
 (lanes.host_parts, run_batch's choice), and checks that both give the same arrays.
+--kernel fused,xla times each variant with the learner through the fused per-sample LWPR
+kernel and through lwpr's XLA path (run_batch's fused=True / False; default: fused only).
+--fused-check 100 runs every learning variant of --methods with that many runs per cell
+through both kernels on the same keys and tests, per noise level, that they agree in
+distribution: movements per target over the last 100 targets of each run, paired on the
+run (paired t and Wilcoxon signed-rank), the share of runs that are identical, and the
+run times of both.
 
 Writes a Markdown table to results/bench/reach_sweep_<platform>.md.
 """
@@ -25,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import os
 import platform
 import shutil
@@ -72,18 +80,18 @@ def machine() -> list[str]:
 CPU_TIMES = []  # (compile, run) process CPU seconds of each timed_batch call
 
 
-def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto", threads="auto"):
+def timed_batch(cfg, keys, sigmas, devices=None, lanes="auto", threads="auto", fused=True):
     """(compile_s, run_s, result): AOT-compile run_batch's programs (initial
     states, a chunk of movements, results) for a group of runs, then drive the
     chunks as run_batch does (lanes.drive: looped lanes on a CPU in one group per
     core, a host thread each; wall seconds; process CPU seconds are appended to
     CPU_TIMES, a load-independent check on a shared machine). lanes as in
     run_batch ("auto" resolves as there); threads: host threads (groups of runs),
-    "auto" as run_batch chooses."""
+    "auto" as run_batch chooses; fused: the LWPR kernel (run_batch's fused)."""
     shard = devices is None or len(devices) > 1
     t0, p0 = time.perf_counter(), time.process_time()
     b = runner.Batch(Reach(cfg), keys, sigmas, shard=shard, devices=devices, lanes=lanes,
-                     parts=None if threads == "auto" else int(threads)).compile()
+                     parts=None if threads == "auto" else int(threads), fused=fused).compile()
     t1, p1 = time.perf_counter(), time.process_time()
     res = b.run()
     t2, p2 = time.perf_counter(), time.process_time()
@@ -113,6 +121,37 @@ def welch_paired(res_a, res_b, lines):
         w = stats.ttest_ind(a.ravel(), b.ravel(), equal_var=False)
         p = stats.ttest_rel(a.mean(1), b.mean(1))
         lines.append(f"| {sg} | {a.mean():.2f} | {b.mean():.2f} | {w.pvalue:.2g} | {p.pvalue:.2g} |")
+
+
+def fused_check(cfgs, R, lines, flush):
+    """Each learning variant through the fused kernel and lwpr's XLA path on the same R keys
+    per cell: per noise level, movements per target over the last 100 targets, the paired
+    tests of the two (on the run), the identical runs, and the run times."""
+    from scipy import stats
+
+    keys = jax.random.split(jax.random.PRNGKey(2), R)
+    lines += [f"## The fused LWPR kernel against lwpr's XLA path: {R} runs per cell, the same keys",
+              "", "Movements per target over the last 100 targets (mean over runs); p: paired "
+              "on the run (t test; Wilcoxon signed-rank over the runs that differ); identical: "
+              "runs whose every movement count is equal; run: the batch's run time (compiled "
+              "apart) with each kernel.", "",
+              "| variant | sigma | fused | xla | paired t p | Wilcoxon p | identical runs | "
+              "run fused (s) | run xla (s) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for m, cfg in cfgs.items():
+        if not cfg.learns:
+            continue
+        _, rf, a = timed_batch(cfg, keys, jnp.asarray(SIGMAS), fused=True)
+        _, rx, b = timed_batch(cfg, keys, jnp.asarray(SIGMAS), fused=False)
+        for i, sg in enumerate(SIGMAS):
+            fa, fb = a.moves[i, :, 100:].mean(1), b.moves[i, :, 100:].mean(1)
+            same = np.all(a.moves[i] == b.moves[i], axis=-1)
+            t = stats.ttest_rel(fa, fb).pvalue if np.any(fa != fb) else 1.0
+            w = stats.wilcoxon(fa, fb).pvalue if np.any(fa != fb) else 1.0
+            lines.append(f"| {m} | {sg} | {fa.mean():.3f} | {fb.mean():.3f} | {t:.3g} | {w:.3g} | "
+                         f"{same.mean():.2f} | {rf:.2f} | {rx:.2f} |")
+            print(lines[-1], flush=True)
+        flush()
+    lines.append("")
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -182,8 +221,15 @@ def main(argv=None):
     ap.add_argument("--n-per-cluster", type=int, default=50)
     ap.add_argument("--max-rfs", type=int, default=None)
     ap.add_argument("--precision", default="float64", help="comma list of float64, float32")
+    ap.add_argument("--kernel", default="fused", help="comma list of fused, xla (the LWPR kernel)")
+    ap.add_argument("--fused-check", type=int, default=0,
+                    help="runs per cell of the fused-vs-XLA agreement table (0: none)")
     ap.add_argument("--out", default=None, help="output .md (default results/bench/reach_sweep_<platform>.md)")
     args = ap.parse_args(argv)
+    kernels = [k for k in args.kernel.split(",") if k]
+    for k in kernels:
+        if k not in ("fused", "xla"):
+            raise SystemExit(f"--kernel {k!r}: expected fused or xla")
 
     methods = [m for m in args.methods.split(",") if m]
     big_methods = [m for m in (args.big_methods or args.methods).split(",") if m]
@@ -208,7 +254,7 @@ def main(argv=None):
     for t in threads:
         if t != "auto" and not (t.isdigit() and int(t) >= 1):
             raise SystemExit(f"--threads {t!r}: expected a count >= 1 or 'auto'")
-    runs_of = [(lm_, th) for lm_ in modes for th in threads]
+    runs_of = [(lm_, th, k) for lm_ in modes for th in threads for k in kernels]
 
     if args.app:
         app_times(args.old, args.app_reps, lines, flush)
@@ -224,24 +270,27 @@ def main(argv=None):
         t_all = time.perf_counter()
         by_mode, by_threads = {}, {}
         for m, cfg in cfgs.items():
-            for lm_, th in runs_of:
-                c, r, res = timed_batch(cfg, keys, sig, lanes=lm_, threads=th)
+            for lm_, th, k in runs_of:
+                c, r, res = timed_batch(cfg, keys, sig, lanes=lm_, threads=th, fused=k == "fused")
                 mode = lanes_lib.resolve(lm_, cfg.learns)
                 results.setdefault(m, res)
                 by_mode.setdefault(m, {}).setdefault(mode, res)
                 by_threads.setdefault(m, {})[th] = res
-                if (lm_, th) == runs_of[0]:
+                if (lm_, th, k) == runs_of[0]:
                     tc, tr = tc + c, tr + r
                 pc, pr = CPU_TIMES[-1]
                 tag = f" [{lm_ if lm_ == mode else f'{lm_}: {mode}'}]" if len(modes) > 1 or lm_ != "auto" else ""
                 if len(threads) > 1:
                     tag += f" [threads {th}]"
+                if len(kernels) > 1:
+                    tag += f" [{k}]"
                 lines.append(f"| {m}{tag} | {c:.1f} | {r:.1f} | {c + r:.1f} | {pc:.1f} / {pr:.1f} |")
                 print(lines[-1], flush=True)
                 flush()
         t_all = time.perf_counter() - t_all
         pcs = np.sum(CPU_TIMES[::len(runs_of)][-len(cfgs):], axis=0)
-        first = f" [threads {runs_of[0][1]}]" if len(threads) > 1 else ""  # sums the first of each
+        first = (f" [threads {runs_of[0][1]}]" if len(threads) > 1 else "") + (
+            f" [{runs_of[0][2]}]" if len(kernels) > 1 else "")  # sums the first of each
         lines += [f"| **all**{first} | {tc:.1f} | {tr:.1f} | {tc + tr:.1f} (end to end {t_all:.1f}) | "
                   f"{pcs[0]:.1f} / {pcs[1]:.1f} |", "",
                   "Sanity figures (mean over runs; CI over runs of the per-run mean; Tp = movements "
@@ -282,6 +331,9 @@ def main(argv=None):
         lines.append("")
         print("\n".join(lines[-30:]), flush=True)
 
+    if args.fused_check:
+        fused_check(cfgs, args.fused_check, lines, flush)
+
     if args.runs and not args.devices:
         lines += ["## Runs per cell (3 noise levels per call)", "",
                   "| variant | runs per cell | compile (s) | run (s) | run per run-cell (ms) |", "|---|---|---|---|---|"]
@@ -290,9 +342,10 @@ def main(argv=None):
             for m, cfg in cfgs.items():
                 if R >= 10000 and m.split(" ")[0] not in big_methods:
                     continue
-                for lm_ in modes:
-                    c, r, _ = timed_batch(cfg, keys, sig, lanes=lm_)
-                    tag = f" [{lanes_lib.resolve(lm_, cfg.learns)}]"
+                for lm_, k in itertools.product(modes, kernels):
+                    c, r, _ = timed_batch(cfg, keys, sig, lanes=lm_, fused=k == "fused")
+                    tag = f" [{lanes_lib.resolve(lm_, cfg.learns)}]" + (
+                        f" [{k}]" if len(kernels) > 1 else "")
                     lines.append(f"| {m}{tag} | {R} | {c:.1f} | {r:.2f} | "
                                  f"{1e3 * r / (R * len(SIGMAS)):.2f} |")
                     print(lines[-1], flush=True)

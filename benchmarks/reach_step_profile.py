@@ -64,13 +64,17 @@ def protocol_parts(cfg, sigma):
     looped run of cfg, the learner executing as the runner runs it, through the protocol
     object where the tree has one (jlearn.protocols), else through the module functions of
     the trees before it."""
-    try:
-        from jlearn import runner
-        from jlearn.protocols import reach as protocol
-    except ImportError:
+    import jlearn
+
+    # A tree before jlearn.protocols: its own module functions (an editable install could
+    # otherwise lend it another tree's jlearn.protocols).
+    if not os.path.isdir(os.path.join(os.path.dirname(jlearn.__file__), "protocols")):
         mod = importlib.import_module(type(cfg).__module__)
         return (cfg.learner_config(), lambda k: mod._init(cfg, k, sigma),
                 lambda s: mod._step(cfg, s), lambda m, x: mod.ascend(cfg, m, x))
+    from jlearn import runner
+    from jlearn.protocols import reach as protocol
+
     p = protocol.Reach(cfg, runner.execution("loop"))
     return (p.learner(), lambda k: p.init(k, sigma), p.step,
             lambda m, x: protocol.ascend(cfg, p.learner(), m, x))

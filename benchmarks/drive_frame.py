@@ -16,6 +16,7 @@ The batched scenario over drawn worlds at 1, 64 and 1024 seeds (a GPU; on the
     python benchmarks/drive_frame.py --cores 0 --world random --cars 1 64 1024 --pca 32
 The chapter's world, both learners:
     python benchmarks/drive_frame.py --cores 0 --cars 1 64 --pca 32 --learner lwpr mlp
+The LWPR learner through lwpr's XLA path instead of the fused kernel: --kernel xla.
 Prints a Markdown table and writes results/bench/drive_frame_<platform>.md.
 """
 
@@ -49,6 +50,9 @@ def _args(argv=None):
     ap.add_argument("--lanes", choices=("auto", "vmap", "loop"), default="auto",
                     help="how a batch of cars advances (scenario.run_phase, jlearn.runner.lanes): "
                          "auto loops on a CPU, one group of cars per core")
+    ap.add_argument("--kernel", choices=("fused", "xla"), default=None,
+                    help="the LWPR learner's execution: the fused per-sample kernel or lwpr's XLA "
+                         "path (default: the scenario's, scenario.learner_config)")
     ap.add_argument("--max-rfs", type=int, default=None, help="LWPR RF slots (default: DriveConfig's)")
     ap.add_argument("--frames", type=int, default=60, help="frames per timed call, one car")
     ap.add_argument("--batch-frames", type=int, default=4, help="frames per timed call, vmapped cars")
@@ -105,7 +109,7 @@ def gist_config(steps: str):
         int(v) for v in steps.split(",")))
 
 
-def setup(k: int, max_rfs, learner_name: str = "lwpr", gcfg=None):
+def setup(k: int, max_rfs, learner_name: str = "lwpr", gcfg=None, kernel=None):
     """World, a PCA basis from 300 teacher frames and a model trained on them
     (the scenario's learner config `lc`), the target being the car's heading
     change per frame (the steering it executed), so that LWPR's RFs take part
@@ -122,7 +126,8 @@ def setup(k: int, max_rfs, learner_name: str = "lwpr", gcfg=None):
     G, P = scenario._teacher_scan_jit(cfg, 300, w, c0, scenario.teacher.init(cfg.teacher),
                                       jax.random.PRNGKey(0))
     per, lcfg, _ = scenario.fit_perception(cfg, G)
-    lc = scenario.learner_config(cfg, lcfg)
+    lc = (scenario.learner_config(cfg, lcfg) if kernel is None else
+          scenario.learner_config(cfg, lcfg, fused=kernel == "fused"))
     Z = jax.vmap(lambda g: pca.project(per.pca, g))(G)
     dyaw = jnp.angle(jnp.exp(1j * jnp.diff(P[:, 2])))
     ls, _ = jax.jit(learner.fit, static_argnums=0)(
@@ -162,7 +167,13 @@ def components(cfg, lc, w, per, ls, repeats):
     y = jnp.zeros((1,), f)
     f_pred = jax.jit(lambda s, x: learner.predict(lc, s, x))
     f_ready = jax.jit(lambda s, x: learner.readiness(lc, s, x))
-    f_upd = jax.jit(lambda s, x: learner.update(lc, s, x, y)[0])
+    # the state donated and carried from call to call, as the scenario's scan updates it
+    f_upd = jax.jit(lambda s, x: learner.update(lc, s, x, y)[0], donate_argnums=0)
+    held = [jax.tree_util.tree_map(jnp.copy, ls)]
+
+    def update():
+        held[0] = f_upd(held[0], z)
+        return held[0]
     f_teach = jax.jit(lambda ts, cs, k: scenario.teacher.step(cfg.teacher, ts, w.trk, cs, k,
                                                               noise_std=w.noise_std))
 
@@ -184,7 +195,7 @@ def components(cfg, lc, w, per, ls, repeats):
         "pca project": lambda: f_pca(g),
         "learner predict": lambda: f_pred(ls, z),
         "learner readiness": lambda: f_ready(ls, z),
-        "learner update (manual frames)": lambda: f_upd(ls, z),
+        "learner update (manual frames)": update,
         "teacher": lambda: f_teach(c.teacher, c.car, c.key),
         "track locate + corners": lambda: f_where(c),
         "operator": lambda: f_op(c.op, ct, corners >= 0),
@@ -204,14 +215,18 @@ def main(a):
     max_gb = a.max_gb if a.max_gb is not None else (0.6 * total_gb if platform_name == "cpu" else 1e9)
     rows, comp_rows, notes, models = [], [], [], []
     for k, lname in itertools.product(a.pca, a.learner):
-        cfg, lcfg, lc, w, per, ls = setup(k, a.max_rfs, lname, gist_config(a.gist_steps))
+        cfg, lcfg, lc, w, per, ls = setup(k, a.max_rfs, lname, gist_config(a.gist_steps),
+                                          a.kernel)
         if lname == "lwpr":
-            act = np.asarray(ls.rfs.active)
-            used = np.bincount(np.asarray(ls.rfs.n_reg)[act])
+            st = learner._lwpr_state(lc, ls)
+            act = np.asarray(st.rfs.active)
+            used = np.bincount(np.asarray(st.rfs.n_reg)[act])
+            how = ("the fused kernel (model kept as a fused.KState)"
+                   if type(ls).__name__ == "KState" else "lwpr's XLA path, compiled widths "
+                   f"{lwpr.engine._widths(lcfg, lwpr.engine.execution(lc.execution))}")
             models.append(f"- LWPR model of the PCA-{k} rows: {int(act.sum())} RFs, projections "
                           "in use: " + ", ".join(f"{c} RFs with {r}" for r, c in enumerate(used)
-                                                 if c) + f"; compiled widths "
-                          f"{lwpr.engine._widths(lcfg, lwpr.engine.execution(scenario.LWPR_EXECUTION))}")
+                                                 if c) + f"; learned through {how}")
         else:
             models.append(f"- MLP of the PCA-{k} rows: hidden {lc.hidden}, ensemble "
                           f"{lc.ensemble}, window {lc.window} ({int(learner.size(lc, ls))} "

@@ -33,6 +33,8 @@ MAP3 = dict(n_in=2, n_out=3, init_D=100.0, init_alpha=50.0, diag_only=True,
             norm_in=(2.0, 0.5), norm_out=(2.0, 2.0, 1.0))
 # A wide RF on anisotropic inputs: PLS adds projections, max_proj = 2 refuses the third.
 PROJ = dict(n_in=4, init_D=0.1, init_alpha=50.0, diag_only=False, max_proj=2)
+# More inputs than rule.SMALL with the diagonal metric (the C++ kernel's sums written out).
+WIDE = dict(n_in=12, init_D=0.5, init_alpha=50.0, w_gen=0.2, diag_only=True, max_proj=4)
 
 fit_j = jax.jit(lwpr.fit, static_argnums=0)
 
@@ -60,6 +62,9 @@ def gpu(*args):
 
 
 def _stream(kind, rng, n):
+    if kind == "wide":
+        X = rng.uniform(-1, 1, (n, 12)) * np.linspace(1.0, 0.2, 12)
+        return X, (np.sin(2 * X[:, 0]) + X[:, 1] * X[:, 2])[:, None]
     if kind == "map3":
         X, Y = ds.map_2d_3d(rng, n)
         return X * np.array([2.0, 0.5]), Y
@@ -199,6 +204,27 @@ def test_bad_arguments_named_before_compile():
         fused.fit(wide, lwpr.init(wide), jnp.zeros((5, 9)), Y, interpret=True)
 
 
+def test_too_wide_names_what_each_kernel_takes():
+    """The kernels take inputs and projections up to rule.SMALL; the C++ one also up to
+    CPU_MAX_IN inputs with the diagonal metric (the full one's products are XLA's)."""
+    def cfg(n, diag=True, proj=4):
+        return lwpr.LWPRConfig(n_in=n, max_rfs=4, diag_only=diag, max_proj=proj)
+
+    for kernel in ("cpu", "gpu", "interpret"):
+        assert fused.too_wide(cfg(8, diag=False), kernel) is None
+    assert fused.too_wide(cfg(fused.CPU_MAX_IN), "cpu") is None
+    assert "n_in=65" in fused.too_wide(cfg(fused.CPU_MAX_IN + 1), "cpu")
+    assert "diag_only=False" in fused.too_wide(cfg(9, diag=False), "cpu")
+    assert "max_proj=9" in fused.too_wide(cfg(12, proj=9), "cpu")
+    for kernel in ("gpu", "interpret"):
+        assert "n_in=9" in fused.too_wide(cfg(9), kernel)
+    if jax.default_backend() == "cpu":
+        assert fused.unavailable(cfg(32)) in (None, fused.unavailable(cfg(4)))
+        with pytest.raises(ValueError, match="n_in=65"):
+            fused.update(cfg(65), fused.to_kstate(cfg(65), lwpr.init(cfg(65))),
+                         jnp.zeros(65), jnp.zeros(1))
+
+
 def test_auto_slots():
     assert [fused.auto_slots(n) for n in (1, 1024, 8192, 16384, 32768, 10 ** 6)] == [
         4, 4, 4, 2, 1, 1]
@@ -277,6 +303,7 @@ def test_kstate_round_trip_is_exact():
     cpu("cross", PRUNE, 300, 24, "cpu"),
     cpu("map3", MAP3, 300, 16, "cpu"),
     cpu("proj", PROJ, 800, 8, "cpu"),
+    cpu("wide", WIDE, 300, 16, "cpu"),
     ("map3", MAP3, 60, 8, "interpret"),
     slow("cross", PRUNE, 300, 24, "interpret"),
     gpu("cross", PRUNE, 300, 24, "gpu"),

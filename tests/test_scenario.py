@@ -269,8 +269,9 @@ SMALL = DriveConfig(
 
 @pytest.fixture(scope="module")
 def small_run():
+    """SMALL through lwpr's XLA path (fused=False), whose numbers SMALL_ROWS_LWPR holds."""
     with jax.enable_x64(False):
-        res = scenario.run_scenario(SMALL, key=jax.random.PRNGKey(1))
+        res = scenario.run_scenario(SMALL, key=jax.random.PRNGKey(1), fused=False)
     return res
 
 
@@ -336,6 +337,34 @@ def test_learner_interface_keeps_the_lwpr_numbers(small_run):
         # float32 means over a run: another CPU's vector code rounds them otherwise (1.3e-5
         # relative on one AMD EPYC, the counts above unchanged)
         np.testing.assert_allclose(g[1:2] + g[5:8], want[1:2] + want[5:8], rtol=1e-4, atol=0)
+
+
+def test_fused_run_agrees_with_the_xla_run(small_run):
+    """SMALL with LWPR through the fused kernel (the scenario's default, the C++ kernel on a
+    CPU): the same decisions as through lwpr's XLA path (small_run) and the same model size,
+    its predictions and path equal up to float32 rounding that the closed loop carries on
+    (1e-5 here)."""
+    with jax.enable_x64(False):
+        res = scenario.run_scenario(SMALL, key=jax.random.PRNGKey(1))
+    lc = res["learner_cfg"]
+    assert lc.execution == scenario.LWPR_EXECUTION
+    if jax.default_backend() == "cpu" and scenario._fused.unavailable(lc.config) is None:
+        assert isinstance(res["learner_state"], scenario._fused.KState)
+    for ph in ("demo", "alone"):
+        got, want = res["phases"][ph], small_run["phases"][ph]
+        assert abs(metrics.release_index(got["released"][0]) -
+                   metrics.release_index(want["released"][0])) <= 3, ph
+        same = got["mode"] == want["mode"]
+        assert same.mean() >= 0.99, ph
+        assert metrics.count_interventions(got["mode"][0]) == \
+            metrics.count_interventions(want["mode"][0]), ph
+        np.testing.assert_array_equal(got["n_rfs"][:, -1], want["n_rfs"][:, -1])
+        for k, tol in (("u_pred", 1e-3), ("x", 1e-3), ("y", 1e-3)):
+            np.testing.assert_allclose(got[k][same], want[k][same], rtol=0, atol=tol,
+                                       err_msg=f"{ph}: {k}")
+        assert np.any(got["u_pred"] != 0)
+    trained = int(res["phases"]["demo"]["trained"].sum())
+    assert int(res["learner_state"].counters[4]) == trained > 0  # n_updates
 
 
 def test_pca_facts(small_run):

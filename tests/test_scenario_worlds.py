@@ -131,6 +131,42 @@ def test_mlp_config_is_sized_and_scaled_from_the_data():
     assert ll.cutoff == DriveConfig().pred_cutoff
 
 
+def test_lwpr_execution_fused_where_the_kernel_takes_the_model():
+    """The driving LWPR learns through the fused kernel (PCA 32 on a CPU), through lwpr's
+    XLA path with fused=False, and where the backend's kernel does not take the model
+    (the chapter's 256 inputs)."""
+    d = DriveConfig()
+    lcfg = dataclasses.replace(d.lwpr, norm_in=3.0, init_D=400.0)
+    fused = scenario.learner_config(d, lcfg)
+    if jax.default_backend() == "cpu":
+        assert fused.execution == scenario.LWPR_EXECUTION and fused.execution.fused
+    assert scenario.learner_config(d, lcfg, fused=False).execution == scenario.XLA_EXECUTION
+    c = DriveConfig.chapter()
+    wide = scenario.learner_config(c, dataclasses.replace(c.lwpr, norm_in=3.0, init_D=400.0))
+    assert wide.execution == scenario.XLA_EXECUTION
+    with pytest.raises(ValueError, match="fused"):
+        scenario.learner_config(d, lcfg, fused=1)
+    with pytest.raises(ValueError, match="fused"):
+        scenario.run_scenario(CFG, fused="xla")
+
+
+@pytest.mark.slow
+def test_seeds_in_lockstep_equal_seeds_in_loops_with_the_fused_kernel():
+    """Two drawn worlds, LWPR through the fused kernel: the seeds vmapped (lanes="vmap",
+    one kernel call for both models) make the decisions of the seeds each in its own loop,
+    their floats equal to rounding."""
+    with jax.enable_x64(False):
+        loop = scenario.run_scenario(CFG, key=KEY, seeds=2, lanes="loop")
+        vm = scenario.run_scenario(CFG, key=KEY, seeds=2, lanes="vmap")
+    for ph in CFG.phases:
+        a, b = vm["phases"][ph.name], loop["phases"][ph.name]
+        for k in ("mode", "trained", "n_rfs"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{ph.name}/{k}")
+        for k in ("x", "y", "u_pred"):
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=2e-3, err_msg=f"{ph.name}/{k}")
+    assert loop["phases"]["cw"]["trained"].any()
+
+
 @pytest.mark.slow
 def test_the_scenario_runs_with_the_network_learner():
     """learner="mlp" on the chapter world: the network trains on manual frames only, its

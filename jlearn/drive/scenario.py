@@ -46,6 +46,7 @@ from jlearn import gist as _gist
 from jlearn.runner import lanes as _lanes
 from jlearn import learner as _learner
 from jlearn import lwpr, mlp, pca
+from jlearn.lwpr import fused as _fused
 from jlearn.drive import camera, car, metrics, operator, teacher, track
 from jlearn.drive import worlds as _worlds
 from jlearn.drive.operator import AUTONOMOUS, OperatorConfig
@@ -157,9 +158,16 @@ def drive_mlp(n_in: int = 32) -> mlp.MLPConfig:
 # features from a third of the arithmetic of every pixel's, within 4 % of them.
 GIST_STEPS = (2, 2, 4, 4)
 
-# The wide RFs here overlap: ~80% of them take part in an update, where
-# computing every slot beats gathering them.
-LWPR_EXECUTION = lwpr.Execution(learn_chunk=0)
+# The LWPR learner's execution: the fused per-sample kernel (`lwpr.fused`), equal to lwpr's
+# XLA path up to rounding, where it takes the model (`fused.too_wide`: on a CPU the C++
+# kernel, up to 64 PCA inputs; not the chapter's 256, where its update is the slower). On one
+# core (benchmarks/drive_frame.py, PCA 32, 200 slots, float32) it predicts in 0.012 ms and
+# learns in 0.032 ms against 0.108 and 0.207 ms for XLA_EXECUTION, a manual frame 0.84 ms of
+# CPU against 1.12. XLA_EXECUTION: lwpr's XLA path (`learner_config(..., fused=False)`),
+# computing every slot (learn_chunk=0), which beats gathering them where the wide RFs overlap
+# (~80% of them take part in an update).
+LWPR_EXECUTION = lwpr.Execution(learn_chunk=0, fused=True)
+XLA_EXECUTION = lwpr.Execution(learn_chunk=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -773,12 +781,18 @@ def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None,
     return carry, rec
 
 
-def learner_config(cfg: DriveConfig, lcfg: lwpr.LWPRConfig):
+def learner_config(cfg: DriveConfig, lcfg: lwpr.LWPRConfig, fused: bool = True):
     """The learner of the scenario (cfg.learner) with its data-set scales: LWPR's
-    fitted LWPRConfig with the prediction cutoff, or the network with LWPR's
-    norm_in and radius = 1 / sqrt(init_D) (`drive_mlp`)."""
+    fitted LWPRConfig with the prediction cutoff (fused: through the fused kernel,
+    LWPR_EXECUTION, where the backend's kernel takes the model; else lwpr's XLA path,
+    XLA_EXECUTION), or the network with LWPR's norm_in and radius = 1 / sqrt(init_D)
+    (`drive_mlp`)."""
+    if not isinstance(fused, bool):
+        raise ValueError(f"learner_config: fused={fused!r} must be a bool")
     if cfg.learner == "lwpr":
-        return _learner.LWPRLearner(lcfg, cutoff=cfg.pred_cutoff, execution=LWPR_EXECUTION)
+        kernel = fused and _fused.too_wide(lcfg) is None
+        return _learner.LWPRLearner(lcfg, cutoff=cfg.pred_cutoff,
+                                    execution=LWPR_EXECUTION if kernel else XLA_EXECUTION)
     return dataclasses.replace(cfg.mlp, norm_in=float(lcfg.norm_in),
                                radius=1.0 / math.sqrt(float(lcfg.init_D)))
 
@@ -803,9 +817,10 @@ def training_length(cfg: DriveConfig) -> float:
 
 
 def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_seed: int = 0,
-                 lanes: str = "auto"):
+                 lanes: str = "auto", fused: bool = True):
     """The whole protocol: teacher laps -> PCA -> phases, for seeds first_seed,
-    ..., first_seed + seeds - 1; lanes: how several seeds advance (`run_phase`).
+    ..., first_seed + seeds - 1; lanes: how several seeds advance (`run_phase`);
+    fused: LWPR through the fused kernel, else lwpr's XLA path (`learner_config`).
     Returns a dict with 'phases' {name: records
     (seeds, T) per field}, 'starts' {name: Carry at the phase's first frame},
     'lwpr_cfg' (the fitted LWPRConfig), 'learner_cfg', 'learner_state' (at the
@@ -815,6 +830,8 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
         raise ValueError(f"run_scenario: seeds must be an int >= 1, got {seeds!r}")
     if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
         raise ValueError(f"run_scenario: first_seed must be an int >= 0, got {first_seed!r}")
+    if not isinstance(fused, bool):
+        raise ValueError(f"run_scenario: fused={fused!r} must be a bool")
     _lanes.check(lanes)
     key = jax.random.PRNGKey(0) if key is None else key
     log = log or (lambda *_: None)
@@ -833,7 +850,7 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
     t = time.time()
     G = teacher_laps(cfg, worlds, k_pca)
     per, lcfg, info = fit_perception(cfg, G)
-    lc = learner_config(cfg, lcfg)
+    lc = learner_config(cfg, lcfg, fused)
     info["t_pca_s"] = time.time() - t
     log(f"PCA from {G.shape[0]} teacher frames: norm_in {info['norm_in']:.4g}, "
         f"d2_med {info['d2_med']:.4g}, init_D {info['init_D']:.4g} ({info['t_pca_s']:.0f} s)")
@@ -940,15 +957,16 @@ def lane_widths(cfg: DriveConfig, worlds: dict) -> dict:
 
 
 def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
-                   first_seed: int = 0, lanes: str = "auto") -> dict:
-    """Run the scenario; returns its frame records and metrics, writes nothing.
+                   first_seed: int = 0, lanes: str = "auto", fused: bool = True) -> dict:
+    """Run the scenario (`run_scenario`); returns its frame records and metrics, writes nothing.
 
     'records' {phase: {field: (seeds, T)}}, 'rows' (per phase and seed), 'mean_rows'
     (per phase, over seeds), 'claims' (`metrics.claims`), 'lane_widths', 'lwpr_cfg',
     'learner_cfg', 'seed_ids', 'world_facts', 'info' (PCA facts), 'timing',
     'frames' {phase: T}.
     """
-    res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed, lanes=lanes)
+    res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed, lanes=lanes,
+                       fused=fused)
     widths = lane_widths(cfg, res["worlds"])
     rows = phase_tables(cfg, res["phases"], widths, res["seed_ids"])
     return dict(records=res["phases"], rows=rows, mean_rows=mean_rows(rows, cfg),

@@ -487,22 +487,44 @@ def fit(cfg: LWPRConfig, state: LWPRState, X, Y, *, block: int = 32, slots: int 
                      config=state.config)
 
 
+# Inputs the C++ kernel takes with a diagonal metric. The rule's sums over the inputs are
+# written out term by term, so the source grows with n_in (32 inputs: 0.75 MB of C++, seconds
+# to build; 256: 5.7 MB, 85 s), and the scalar code loses to XLA's vectorised slots as inputs
+# grow: on the driving model (benchmarks/drive_frame.py, one core, float32, 200 slots) an
+# update took 0.032 / 0.084 / 1.99 ms at 32 / 64 / 256 inputs against XLA's 0.21 / 0.29 /
+# 0.84 ms. A full metric's products over more than rule.SMALL inputs are XLA's (dot_general),
+# which no kernel writes out.
+CPU_MAX_IN = 64
+
+
+def too_wide(cfg: LWPRConfig, kernel: str | None = None) -> str | None:
+    """Why the kernel ("cpu", "gpu" or "interpret"; None: the default backend's) cannot
+    take cfg's axes (one line), or None where it can: the kernels unroll inputs and
+    projections up to rule.SMALL; the C++ one also inputs up to CPU_MAX_IN with diag_only."""
+    kernel = jax.default_backend() if kernel is None else kernel
+    wide_ok = kernel == "cpu" and cfg.diag_only and cfg.n_in <= CPU_MAX_IN
+    if cfg.n_proj <= rule.SMALL and (cfg.n_in <= rule.SMALL or wide_ok):
+        return None
+    return (f"n_in={cfg.n_in}, max_proj={cfg.n_proj}, diag_only={cfg.diag_only}: the kernels "
+            f"unroll the rule's small axes, up to {rule.SMALL} (the C++ kernel: inputs up to "
+            f"{CPU_MAX_IN} with diag_only)")
+
+
 def _kernel_choice(fn: str, cfg: LWPRConfig, block, slots, interpret: bool):
     """(kernel, block, slots) for a call of fused.<fn>, checked: kernel "cpu"
     (C++), "gpu" (Pallas Triton) or "interpret"; a ValueError names what the
     kernels cannot run."""
-    if max(cfg.n_in, cfg.n_proj) > rule.SMALL:
-        raise ValueError(
-            f"lwpr.fused.{fn}: n_in={cfg.n_in}, max_proj={cfg.n_proj}: the kernel unrolls the "
-            f"rule's small axes, up to {rule.SMALL}; use lwpr.{fn}")
+    backend = jax.default_backend()
+    kernel = "interpret" if interpret else backend
+    why = too_wide(cfg, kernel)
+    if why is not None:
+        raise ValueError(f"lwpr.fused.{fn}: {why}; use lwpr.{fn}")
     if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1 or (
             block & (block - 1)):
         raise ValueError(f"lwpr.fused.{fn}: block={block!r} must be a power of two")
     if slots is not None and (isinstance(slots, bool) or not isinstance(
             slots, (int, np.integer)) or slots < 1 or (slots & (slots - 1))):
         raise ValueError(f"lwpr.fused.{fn}: slots={slots!r} must be a power of two")
-    backend = jax.default_backend()
-    kernel = "interpret" if interpret else backend
     if kernel not in ("cpu", "gpu", "interpret"):
         raise ValueError(
             f"lwpr.fused.{fn} compiles for a GPU (Pallas Triton) or a CPU (C++); the backend is "
@@ -660,7 +682,7 @@ def _query(kind: str, cfg: LWPRConfig, state: KState, x, cutoff):
     _check_kstate(kind, cfg, state)
     lwpr._check_shape(f"fused.{kind}", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
     lwpr._check_cutoff(f"fused.{kind}", cutoff)
-    if jax.default_backend() == "cpu" and max(cfg.n_in, cfg.n_proj) <= rule.SMALL:
+    if jax.default_backend() == "cpu" and too_wide(cfg, "cpu") is None:
         from jlearn.lwpr import fused_cpu
 
         return fused_cpu.query(kind, cfg, *state[:3], jnp.asarray(x, state.fl.dtype), cutoff)
@@ -685,10 +707,10 @@ def unavailable(cfg: LWPRConfig) -> str | None:
     """Why this backend cannot run the fused kernels for cfg (one line), or
     None where it can: a CPU needs a C++ compiler (`jlearn.cgen.compiler`), a
     GPU runs Pallas, other backends have no kernel here."""
-    if max(cfg.n_in, cfg.n_proj) > rule.SMALL:
-        return (f"n_in={cfg.n_in}, max_proj={cfg.n_proj}: the kernels unroll the rule's small "
-                f"axes, up to {rule.SMALL}")
     backend = jax.default_backend()
+    why = too_wide(cfg, backend)
+    if why is not None and backend in ("cpu", "gpu"):
+        return why
     if backend == "cpu":
         from jlearn import cgen
 

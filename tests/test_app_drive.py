@@ -146,8 +146,9 @@ SHORT = ["experiment=drive", "experiment.layout=small",
 def _fake_experiment(calls, spread=False):
     """A stand-in for scenario.run_experiment on _fake_records (spread: each seed its own
     path and cross-track)."""
-    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto"):
-        calls.append((cfg, seeds))
+    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto",
+                            fused=True):
+        calls.append((cfg, seeds, fused))
         recs, frames = _fake_records(cfg, seeds)
         if spread:
             for rec in recs.values():
@@ -156,8 +157,8 @@ def _fake_experiment(calls, spread=False):
         rows = scenario.phase_tables(cfg, recs, {"demo": 0.5})
         return dict(records=recs, rows=rows, mean_rows=scenario.mean_rows(rows, cfg),
                     lane_widths={"demo": 0.5}, lwpr_cfg=cfg.lwpr,
-                    learner_cfg=scenario.learner_config(cfg, cfg.lwpr), info={"init_D": 1.0},
-                    timing={"total": 0.0}, seeds=seeds, frames=frames,
+                    learner_cfg=scenario.learner_config(cfg, cfg.lwpr, fused),
+                    info={"init_D": 1.0}, timing={"total": 0.0}, seeds=seeds, frames=frames,
                     seed_ids=list(range(seeds)), world_facts=None)
 
     return fake_run_experiment
@@ -190,6 +191,21 @@ def test_run_drive_writes_checks_and_resumes(tmp_path, monkeypatch, capsys):
     assert "demo/mode has values outside" in capsys.readouterr().out
     c2 = _compose([*SHORT, "experiment.seeds=1"])
     assert not app.run_drive(c2, out)["skipped"] and len(calls) == 3
+
+
+def test_kernel_reaches_the_scenario(tmp_path, monkeypatch):
+    """kernel=xla runs the scenario with fused=False (the default kernel=fused with True),
+    recorded in the job's file and its identity (another kernel is another job)."""
+    calls = []
+    monkeypatch.setattr(scenario, "run_experiment", _fake_experiment(calls))
+    out = str(tmp_path / "drive")
+    for kernel, fused in (("fused", True), ("xla", False)):
+        r = app.run_drive(_compose([*SHORT, f"kernel={kernel}"]), out)
+        assert not r["skipped"] and calls[-1][2] is fused
+        _, meta = results.load(os.path.join(out, results.DRIVE_FILE))
+        assert meta["kernel"] == kernel and meta["signature"]["kernel"] == kernel
+        assert meta["learner_config"]["execution"]["fused"] is fused
+    assert len(calls) == 2
 
 
 def test_jlearn_report_reads_drive_output_full_or_summary(tmp_path, monkeypatch, capsys):
@@ -325,7 +341,8 @@ def test_seed_blocks_combine_into_the_one_job_table(tmp_path, monkeypatch):
     same seeds in one job; the block jobs' folders name their seeds."""
     from jlearn.report import drive as drive_report
 
-    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto"):
+    def fake_run_experiment(cfg, seeds=1, key=None, log=print, first_seed=0, lanes="auto",
+                            fused=True):
         ids = list(range(first_seed, first_seed + seeds))
         recs, frames = _seed_records(cfg, ids)
         widths = {"cw": 0.5, "markers": 0.5}

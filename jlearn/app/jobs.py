@@ -327,7 +327,8 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     with jax.enable_x64(cfg.jax.x64):
         res = scenario.run_experiment(dcfg, seeds=int(e.seeds),
                                       key=jax.random.PRNGKey(int(e.seed)), log=log,
-                                      first_seed=int(e.first_seed), lanes=cfg.lanes)
+                                      first_seed=int(e.first_seed), lanes=cfg.lanes,
+                                      fused=cfg.kernel == "fused")
     elapsed = time.time() - t0
     arrays = {f"{ph}/{k}": np.asarray(v) for ph, rec in res["records"].items()
               for k, v in rec.items()}
@@ -336,7 +337,7 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "seeds": int(e.seeds), "seed": int(e.seed), "first_seed": int(e.first_seed),
         "frames": res["frames"], "config": _asdict(dcfg), "lwpr_config": _asdict(res["lwpr_cfg"]), "info": res["info"],
         "learner_config": _asdict(res["learner_cfg"]), "seed_ids": res["seed_ids"],
-        "world_facts": res["world_facts"],
+        "world_facts": res["world_facts"], "kernel": cfg.kernel,
         "timing": res["timing"], "lane_widths": res["lane_widths"], "elapsed_s": elapsed,
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),

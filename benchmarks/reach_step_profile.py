@@ -2,7 +2,9 @@
 
 For the planar reach (ReachConfig defaults) and the pose experiment (PoseConfig defaults,
 7-DoF arm), one lane, float64: each part of a movement is compiled on its own and timed
-in a loop of --iters calls inside one compiled program (so dispatch is not counted), on a
+in a loop of --iters calls inside one compiled program (so dispatch is not counted; the
+least process CPU time of 5 such loops, which a shared machine's other jobs disturb less
+than the wall time), on a
 learner trained on --train samples of a run's kind. Parts: the kinematics pass, the
 learner update, the model Jacobian (learner Jacobian + pseudo-inverse), the integrated
 method's ascent (once per target), and a whole movement (the protocol's step, the state
@@ -41,15 +43,20 @@ from jlearn import reach_pose as rp  # noqa: E402
 
 
 def per_call_us(f, x, iters):
-    """Microseconds per application of f inside a compiled fori_loop (x -> x)."""
+    """Microseconds per application of f inside a compiled fori_loop (x -> x): the least
+    process CPU time of REPEATS calls of the loop (on a shared machine the wall time counts
+    the other jobs; the CPU time much less so)."""
     g = jax.jit(lambda x: jax.lax.fori_loop(0, iters, lambda i, x: f(x), x)).lower(x).compile()
     jax.block_until_ready(g(x))
     best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
+    for _ in range(REPEATS):
+        t0 = time.process_time()
         jax.block_until_ready(g(x))
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return 1e6 * best / iters
+
+
+REPEATS = 5
 
 
 def nudge(tree, v):
@@ -151,7 +158,7 @@ def main(argv=None):
              f"- date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; "
              f"load average at start: {os.getloadavg()[0]:.1f}",
              f"- one lane, float64, each part compiled alone and called {a.iters} times in a "
-             f"compiled loop (best of 3); learner trained on {a.train} samples near the start "
+             f"compiled loop (least process CPU time of {REPEATS}); learner trained on {a.train} samples near the start "
              "configuration", ""]
     if old:
         lines += [f"- old: the tree at `{a.old}`, timed in a subprocess just before; new: this "

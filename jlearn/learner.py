@@ -217,11 +217,6 @@ def _lwpr_init(cfg: LWPRLearner, key):
     return fused.to_kstate(cfg.config, state)
 
 
-def _lwpr_state(cfg: LWPRLearner, state):
-    """state as an LWPRState (a KState's converted: for what the kernel has no call of)."""
-    return fused.from_kstate(cfg.config, state) if isinstance(state, fused.KState) else state
-
-
 def _lwpr_update(cfg: LWPRLearner, state, x, y):
     if isinstance(state, fused.KState):
         return fused.update(cfg.config, state, x, y)
@@ -243,14 +238,16 @@ def _lwpr_jacobian(cfg: LWPRLearner, state, x):
 def _lwpr_readiness(cfg: LWPRLearner, state, x):
     """min over outputs of the largest trustworthy RF activation at x (reach
     eq. 7); 0 where an output has no trustworthy RF."""
-    w = lwpr.activations(cfg.config, _lwpr_state(cfg, state), x, trusted_only=True)
+    lib = fused if isinstance(state, fused.KState) else lwpr
+    w = lib.activations(cfg.config, state, x, trusted_only=True)
     return jnp.min(jnp.max(w, axis=-1))
 
 
 def _lwpr_log_readiness(cfg: LWPRLearner, state, x):
     """min over outputs of max over trustworthy RFs of log w, from the
     kernel's exponent (finite far from every RF for the gaussian kernel)."""
-    logw = lwpr.log_activations(cfg.config, _lwpr_state(cfg, state), x, trusted_only=True)
+    lib = fused if isinstance(state, fused.KState) else lwpr
+    logw = lib.log_activations(cfg.config, state, x, trusted_only=True)
     return jnp.min(jnp.max(logw, axis=-1))
 
 

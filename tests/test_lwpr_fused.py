@@ -391,6 +391,24 @@ def test_predict_and_jacobian_equal_lwpr():
                                    atol=1e-14 if fn == "jacobian" else 1e-7)
 
 
+def test_activations_on_the_rows_equal_lwpr():
+    """fused.activations / log_activations read c and D off the rows: lwpr's values on the
+    same model (every slot, trusted only or not) and the same gradient in x."""
+    cfg = lwpr.LWPRConfig(max_rfs=16, **MAP3)
+    X, Y = map(jnp.asarray, _stream("map3", np.random.default_rng(6), 30))
+    st = fit_j(cfg, lwpr.init(cfg), X, Y)
+    ks = fused.to_kstate(cfg, st)
+    assert int(jnp.sum(st.rfs.active)) > 3 and bool(jnp.any(st.rfs.active & ~st.rfs.trustworthy))
+    for fn in ("activations", "log_activations"):
+        for trusted in (False, True):
+            got = jax.jit(jax.vmap(lambda x: getattr(fused, fn)(cfg, ks, x, trusted)))(X[:5])
+            want = jax.jit(jax.vmap(lambda x: getattr(lwpr, fn)(cfg, st, x, trusted)))(X[:5])
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    g = jax.jit(jax.grad(lambda x: jnp.max(fused.log_activations(cfg, ks, x, True))))(X[0])
+    w = jax.jit(jax.grad(lambda x: jnp.max(lwpr.log_activations(cfg, st, x, True))))(X[0])
+    np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+
+
 def test_kstate_bad_arguments_named():
     cfg = _small()
     ks = fused.to_kstate(cfg, lwpr.init(cfg))

@@ -703,6 +703,49 @@ def jacobian(cfg: LWPRConfig, state: KState, x, cutoff=0.001):
     return _query("jacobian", cfg, state, x, cutoff)
 
 
+def _q_rows(cfg: LWPRConfig, state: KState, x):
+    """q = dx^T D dx (n_out, max_rfs) at x from the centres and metrics read off the rows
+    (c and D lead each row: nothing else of the state is converted)."""
+    lay = layout(cfg, np.dtype(state.fl.dtype).name)
+    n = cfg.n_in
+    oc, od = lay.offset["c"], lay.offset["D"]
+    c = state.fl[..., oc:oc + n]
+    D = state.fl[..., od:od + int(np.prod(lay.shape["D"]))].reshape(
+        state.fl.shape[:-1] + lay.shape["D"])
+    xn, _, _ = engine._normalised(cfg, jnp.asarray(x, state.fl.dtype))
+    return jax.vmap(lambda D, c: rule.quad(cfg, D, xn[None, :] - c))(D, c)
+
+
+def _included(state: KState, trusted_only):
+    act = state.act.astype(bool)
+    return jnp.where(trusted_only, act & state.ints[..., 0].astype(bool), act)
+
+
+def activations(cfg: LWPRConfig, state: KState, x, trusted_only=False):
+    """`lwpr.activations` on a KState: w (n_out, max_rfs) at x, 0 for inactive slots (and
+    untrustworthy RFs if trusted_only); the same arithmetic on the rows' c and D."""
+    from jlearn import lwpr
+
+    lwpr._check_cfg("fused.activations", cfg)
+    _check_kstate("activations", cfg, state)
+    lwpr._check_shape("fused.activations", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
+    return jnp.where(_included(state, trusted_only), rule.kernel(cfg, _q_rows(cfg, state, x)),
+                     0.0)
+
+
+def log_activations(cfg: LWPRConfig, state: KState, x, trusted_only=False):
+    """`lwpr.log_activations` on a KState: log w (n_out, max_rfs) from q, -inf where
+    excluded; differentiable in x (an ascent in input space climbs it)."""
+    from jlearn import lwpr
+
+    lwpr._check_cfg("fused.log_activations", cfg)
+    _check_kstate("log_activations", cfg, state)
+    lwpr._check_shape("fused.log_activations", "x", x, (cfg.n_in,),
+                      f"one input of n_in={cfg.n_in}")
+    return jnp.where(_included(state, trusted_only),
+                     rule.log_kernel(cfg, _q_rows(cfg, state, x)), -jnp.inf)
+
+
 def unavailable(cfg: LWPRConfig) -> str | None:
     """Why this backend cannot run the fused kernels for cfg (one line), or
     None where it can: a CPU needs a C++ compiler (`jlearn.cgen.compiler`), a

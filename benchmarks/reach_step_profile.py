@@ -108,10 +108,12 @@ def profile(name, cfg, arm, q0, x_of, sigma, iters, train):
 
     add("kinematics pass", per_call_us(lambda q: nudge(q, arm_lib.kinematics(arm, q).pos), q, iters))
     add("learner update", per_call_us(lambda m: learner.update(lc, m, x, q)[0], model, iters))
-    add("learner predict", per_call_us(lambda m: nudge(m, learner.predict(lc, m, x)[0]), model, iters))
-    add("learner Jacobian", per_call_us(lambda m: nudge(m, learner.jacobian(lc, m, x)[1]), model, iters))
+    # A query feeds its input, not the model (a nudge of the model would add a model-sized
+    # copy to every call).
+    add("learner predict", per_call_us(lambda x: nudge(x, learner.predict(lc, model, x)[0]), x, iters))
+    add("learner Jacobian", per_call_us(lambda x: nudge(x, learner.jacobian(lc, model, x)[1]), x, iters))
     add("ascent (once per target)", per_call_us(
-        lambda m: nudge(m, ascend(m, x + 0.05)), model, max(iters // 10, 1)))
+        lambda x: nudge(x, ascend(model, x + 0.05)), x, max(iters // 10, 1)))
     s = init(key)
     s = jax.jit(lambda s: jax.lax.fori_loop(0, cfg.n_init + 40, lambda i, s: step(s), s))(s)
     add("whole movement (integrated run)", per_call_us(step, s, iters))

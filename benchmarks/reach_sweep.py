@@ -3,7 +3,9 @@
 Modes (combinable):
   --app           the `jlearn` command itself (the default sweep and its report), end to
                   end in a subprocess: with an empty compilation cache, then warm; with
-                  --old REV the same for a git worktree of REV, alternated, in one run
+                  --old REV the same for a git worktree of REV, alternated, in one run;
+                  --app-args "-cd sweeps -cn seeds_100" times that command instead (the
+                  jobs' own times from their log lines too)
   default         the paper sweep: lm, naive, integrated (hybrid), integrated
                   jacobian=hybrid_once and jacobian=model x 3 noise levels x 10
                   runs x 200 targets, end to end including compile, plus sanity
@@ -35,6 +37,8 @@ import datetime
 import itertools
 import os
 import platform
+import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -158,22 +162,26 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _jlearn(tree, out, cache, extra=()):
-    """Wall seconds of `python -m jlearn out=OUT jax.cache_dir=CACHE` run in tree (its own
-    code and configs), progress bars on as a user sees them; the log is kept beside out."""
+    """(wall seconds, {job label: its own seconds}) of `python -m jlearn out=OUT
+    jax.cache_dir=CACHE EXTRA` run in tree (its own code and configs), progress bars on as a
+    user sees them; the log is kept beside out."""
     env = dict(os.environ, PYTHONPATH=tree)
-    cmd = [sys.executable, "-m", "jlearn", f"out={out}", f"jax.cache_dir={cache}", *extra]
+    cmd = [sys.executable, "-m", "jlearn", *extra, f"out={out}", f"jax.cache_dir={cache}"]
     t0 = time.perf_counter()
     with open(out + ".log", "w") as log:
         rc = subprocess.run(cmd, cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
     dt = time.perf_counter() - t0
     if rc != 0:
         raise RuntimeError(f"{' '.join(cmd)} in {tree} failed (rc {rc}); see {out}.log")
-    return dt
+    with open(out + ".log") as log:
+        jobs = dict(re.findall(r"^\[jlearn\] ([^:\n]+):.*, ([0-9.]+) s -> ", log.read(), re.M))
+    return dt, {k: float(v) for k, v in jobs.items()}
 
 
-def app_times(old, reps, lines, flush):
-    """The default sweep end to end: for each code tree an empty cache (cold), then the
-    same cache with a fresh output folder (warm); trees alternated, reps times."""
+def app_times(old, reps, lines, flush, extra=()):
+    """The default sweep (or `jlearn EXTRA`) end to end: for each code tree an empty cache
+    (cold), then the same cache with a fresh output folder (warm); trees alternated, reps
+    times; then each job's own time (its log line) per tree and cache."""
     tmp = tempfile.mkdtemp(prefix="jlearn-bench-")
     trees = [("this tree", ROOT)]
     wt = None
@@ -184,14 +192,19 @@ def app_times(old, reps, lines, flush):
         rev = subprocess.run(["git", "-C", wt, "rev-parse", "--short", "HEAD"], check=True,
                              capture_output=True, text=True).stdout.strip()
         trees.append((f"old ({rev})", wt))
-    lines += ["## `jlearn` end to end (the default sweep and its report, progress bars on)", "",
+    what = f"`jlearn {' '.join(extra)}`" if extra else "the default sweep and its report"
+    lines += [f"## `jlearn` end to end ({what}, progress bars on)", "",
               "| code | repeat | empty cache (s) | warm cache (s) |", "|---|---|---:|---:|"]
+    jobs = {}  # (tree, cache) -> {job: [seconds per repeat]}
     try:
         for i in range(reps):
             for label, tree in (trees if i % 2 == 0 else trees[::-1]):
                 cache = os.path.join(tmp, f"cache-{i}-{len(label)}")
-                cold = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache)
-                warm = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache)
+                cold, jc = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache, extra)
+                warm, jw = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache, extra)
+                for c, j in (("empty", jc), ("warm", jw)):
+                    for k, v in j.items():
+                        jobs.setdefault((label, c), {}).setdefault(k, []).append(v)
                 lines.append(f"| {label} | {i + 1} | {cold:.1f} | {warm:.1f} |")
                 print(lines[-1], flush=True)
                 flush()
@@ -200,7 +213,18 @@ def app_times(old, reps, lines, flush):
             subprocess.run(["git", "-C", ROOT, "worktree", "remove", "--force", wt],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         shutil.rmtree(tmp, ignore_errors=True)
+    names = sorted({k for j in jobs.values() for k in j})
+    if names:
+        cols = sorted(jobs)
+        lines += ["", "Each job's own time (its log line: the batch, compiling included; median "
+                  "over repeats), seconds:", "",
+                  "| job | " + " | ".join(f"{t}, {c} cache" for t, c in cols) + " |",
+                  "|---|" + "---:|" * len(cols)]
+        for n in names:
+            lines.append(f"| {n} | " + " | ".join(
+                f"{np.median(jobs[c][n]):.1f}" if n in jobs[c] else "-" for c in cols) + " |")
     lines.append("")
+    flush()
 
 
 def main(argv=None):
@@ -208,6 +232,8 @@ def main(argv=None):
     ap.add_argument("--app", action="store_true", help="time the `jlearn` command end to end")
     ap.add_argument("--old", default="", help="with --app: also a git worktree of this revision")
     ap.add_argument("--app-reps", type=int, default=1)
+    ap.add_argument("--app-args", default="", help='with --app: the jlearn arguments, e.g. '
+                    '"-cd sweeps -cn seeds_100" (default: none, the default sweep)')
     ap.add_argument("--lanes", default="auto", help="comma list of auto, vmap, loop")
     ap.add_argument("--threads", default="auto",
                     help="comma list of host thread counts for looped lanes (1, 2, auto)")
@@ -257,7 +283,7 @@ def main(argv=None):
     runs_of = [(lm_, th, k) for lm_ in modes for th in threads for k in kernels]
 
     if args.app:
-        app_times(args.old, args.app_reps, lines, flush)
+        app_times(args.old, args.app_reps, lines, flush, shlex.split(args.app_args))
 
     if not args.no_sweep:
         R = args.sweep_runs

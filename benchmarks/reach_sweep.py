@@ -38,6 +38,7 @@ import itertools
 import os
 import platform
 import re
+import resource
 import shlex
 import shutil
 import subprocess
@@ -162,20 +163,23 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _jlearn(tree, out, cache, extra=()):
-    """(wall seconds, {job label: its own seconds}) of `python -m jlearn out=OUT
-    jax.cache_dir=CACHE EXTRA` run in tree (its own code and configs), progress bars on as a
-    user sees them; the log is kept beside out."""
+    """(wall seconds, CPU seconds, {job label: its own seconds}) of `python -m jlearn
+    out=OUT jax.cache_dir=CACHE EXTRA` run in tree (its own code and configs), progress bars
+    on as a user sees them; the log is kept beside out. CPU: the process's user + system
+    time (what the machine's other jobs disturb least)."""
     env = dict(os.environ, PYTHONPATH=tree)
     cmd = [sys.executable, "-m", "jlearn", *extra, f"out={out}", f"jax.cache_dir={cache}"]
-    t0 = time.perf_counter()
+    t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     with open(out + ".log", "w") as log:
         rc = subprocess.run(cmd, cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
-    dt = time.perf_counter() - t0
+    dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if rc != 0:
         raise RuntimeError(f"{' '.join(cmd)} in {tree} failed (rc {rc}); see {out}.log")
     with open(out + ".log") as log:
-        jobs = dict(re.findall(r"^\[jlearn\] ([^:\n]+):.*, ([0-9.]+) s -> ", log.read(), re.M))
-    return dt, {k: float(v) for k, v in jobs.items()}
+        # (the bars of older trees drawn into a log precede a line with \r)
+        jobs = dict(re.findall(r"\[jlearn\] ([^:\n\r]+):[^\n]*?, ([0-9.]+) s -> ", log.read()))
+    return dt, cpu, {k: float(v) for k, v in jobs.items()}
 
 
 def app_times(old, reps, lines, flush, extra=()):
@@ -194,18 +198,21 @@ def app_times(old, reps, lines, flush, extra=()):
         trees.append((f"old ({rev})", wt))
     what = f"`jlearn {' '.join(extra)}`" if extra else "the default sweep and its report"
     lines += [f"## `jlearn` end to end ({what}, progress bars on)", "",
-              "| code | repeat | empty cache (s) | warm cache (s) |", "|---|---|---:|---:|"]
+              "| code | repeat | empty cache (s) | warm cache (s) | CPU, empty / warm (s) | "
+              "load average before |", "|---|---|---:|---:|---:|---|"]
     jobs = {}  # (tree, cache) -> {job: [seconds per repeat]}
     try:
         for i in range(reps):
             for label, tree in (trees if i % 2 == 0 else trees[::-1]):
                 cache = os.path.join(tmp, f"cache-{i}-{len(label)}")
-                cold, jc = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache, extra)
-                warm, jw = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache, extra)
+                load = os.getloadavg()[0]
+                cold, cc, jc = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache, extra)
+                warm, cw, jw = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache, extra)
                 for c, j in (("empty", jc), ("warm", jw)):
                     for k, v in j.items():
                         jobs.setdefault((label, c), {}).setdefault(k, []).append(v)
-                lines.append(f"| {label} | {i + 1} | {cold:.1f} | {warm:.1f} |")
+                lines.append(f"| {label} | {i + 1} | {cold:.1f} | {warm:.1f} | {cc:.1f} / {cw:.1f} | "
+                             f"{load:.1f} |")
                 print(lines[-1], flush=True)
                 flush()
     finally:

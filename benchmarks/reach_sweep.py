@@ -162,30 +162,33 @@ def fused_check(cfgs, R, lines, flush):
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _jlearn(tree, out, cache, extra=()):
+def _jlearn(tree, out, cache, extra=(), log_path=None):
     """(wall seconds, CPU seconds, {job label: its own seconds}) of `python -m jlearn
     out=OUT jax.cache_dir=CACHE EXTRA` run in tree (its own code and configs), progress bars
-    on as a user sees them; the log is kept beside out. CPU: the process's user + system
+    on as a user sees them; the log is kept at log_path (default: beside out). CPU: the process's user + system
     time (what the machine's other jobs disturb least)."""
     env = dict(os.environ, PYTHONPATH=tree)
     cmd = [sys.executable, "-m", "jlearn", *extra, f"out={out}", f"jax.cache_dir={cache}"]
+    log_path = log_path or out + ".log"
     t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-    with open(out + ".log", "w") as log:
+    with open(log_path, "w") as log:
         rc = subprocess.run(cmd, cwd=tree, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
     dt, r1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
     if rc != 0:
-        raise RuntimeError(f"{' '.join(cmd)} in {tree} failed (rc {rc}); see {out}.log")
-    with open(out + ".log") as log:
+        raise RuntimeError(f"{' '.join(cmd)} in {tree} failed (rc {rc}); see {log_path}")
+    with open(log_path) as log:
         # (the bars of older trees drawn into a log precede a line with \r)
         jobs = dict(re.findall(r"\[jlearn\] ([^:\n\r]+):[^\n]*?, ([0-9.]+) s -> ", log.read()))
     return dt, cpu, {k: float(v) for k, v in jobs.items()}
 
 
-def app_times(old, reps, lines, flush, extra=()):
+def app_times(old, reps, lines, flush, extra=(), keep=None, warm_too=True):
     """The default sweep (or `jlearn EXTRA`) end to end: for each code tree an empty cache
     (cold), then the same cache with a fresh output folder (warm); trees alternated, reps
-    times; then each job's own time (its log line) per tree and cache."""
+    times; then each job's own time (its log line) per tree and cache. keep: the folder the
+    first cold run of this tree writes to (e.g. the committed results the command makes);
+    warm_too=False: the empty cache only."""
     tmp = tempfile.mkdtemp(prefix="jlearn-bench-")
     trees = [("this tree", ROOT)]
     wt = None
@@ -206,8 +209,12 @@ def app_times(old, reps, lines, flush, extra=()):
             for label, tree in (trees if i % 2 == 0 else trees[::-1]):
                 cache = os.path.join(tmp, f"cache-{i}-{len(label)}")
                 load = os.getloadavg()[0]
-                cold, cc, jc = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-cold"), cache, extra)
-                warm, cw, jw = _jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"), cache, extra)
+                dest = (os.path.abspath(keep) if keep and i == 0 and tree == ROOT
+                        else os.path.join(tmp, f"out-{i}-{len(label)}-cold"))
+                cold, cc, jc = _jlearn(tree, dest, cache, extra,
+                                       os.path.join(tmp, f"out-{i}-{len(label)}-cold.log"))
+                warm, cw, jw = (_jlearn(tree, os.path.join(tmp, f"out-{i}-{len(label)}-warm"),
+                                        cache, extra) if warm_too else (float("nan"),) * 2 + ({},))
                 for c, j in (("empty", jc), ("warm", jw)):
                     for k, v in j.items():
                         jobs.setdefault((label, c), {}).setdefault(k, []).append(v)
@@ -239,6 +246,9 @@ def main(argv=None):
     ap.add_argument("--app", action="store_true", help="time the `jlearn` command end to end")
     ap.add_argument("--old", default="", help="with --app: also a git worktree of this revision")
     ap.add_argument("--app-reps", type=int, default=1)
+    ap.add_argument("--app-out", default=None,
+                    help="with --app: the folder this tree's first empty-cache run writes to")
+    ap.add_argument("--app-no-warm", action="store_true", help="with --app: the empty cache only")
     ap.add_argument("--app-args", default="", help='with --app: the jlearn arguments, e.g. '
                     '"-cd sweeps -cn seeds_100" (default: none, the default sweep)')
     ap.add_argument("--lanes", default="auto", help="comma list of auto, vmap, loop")
@@ -290,7 +300,8 @@ def main(argv=None):
     runs_of = [(lm_, th, k) for lm_ in modes for th in threads for k in kernels]
 
     if args.app:
-        app_times(args.old, args.app_reps, lines, flush, shlex.split(args.app_args))
+        app_times(args.old, args.app_reps, lines, flush, shlex.split(args.app_args), args.app_out,
+                  not args.app_no_warm)
 
     if not args.no_sweep:
         R = args.sweep_runs

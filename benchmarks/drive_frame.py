@@ -2,7 +2,7 @@
 
 One frame = render + Gist + PCA + learner predict and readiness (+ learner
 update on a manual frame) + teacher, operator, car step, exactly
-`jlearn.drive.scenario.frame`, run as the scenario runs it (a jitted lax.scan
+`jlearn.protocols.drive.frame`, run as the scenario runs it (a jitted lax.scan
 over frames): `run_chunk` for one car, `run_chunk_batch` for cars sharing the
 chapter's world, `run_chunk_worlds` for cars each in its own drawn world
 (`--world random`, the seeds study: `--distinct` worlds drawn and built, repeated
@@ -80,9 +80,10 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from jlearn import gist, learner, lwpr, pca  # noqa: E402
-from jlearn.drive import camera, car, scenario, track  # noqa: E402
-from jlearn.drive import worlds as dworlds  # noqa: E402
-from jlearn.drive.scenario import DriveConfig, Phase  # noqa: E402
+from jlearn.protocols import drive as scenario  # noqa: E402
+from jlearn.protocols.drive import DriveConfig, Phase  # noqa: E402
+from jlearn.worlds.drive import camera, car, track  # noqa: E402
+from jlearn.worlds.drive import worlds as dworlds  # noqa: E402
 
 
 from machine import cpu_model  # noqa: E402

@@ -1,8 +1,8 @@
 """Learner cost: updates per second and bytes per model, LWPR beside the MLP.
 
-Both learners through jlearn.learner on one task at the reaching
+Both learners through jlearn.learners.learner on one task at the reaching
 experiment's scale: inputs uniform in a 15 dm square (norm_in 15), three
-smooth outputs (jlearn.datasets.map_2d_3d_fn of the input / 7.5).
+smooth outputs (jlearn.learners.datasets.map_2d_3d_fn of the input / 7.5).
 - lwpr: the reach settings (n_in 2, n_out 3, diag_only, init_D 400,
   init_alpha 50, w_gen 0.2, max_rfs 128) and reach's execution
   (learn_chunk 0);
@@ -62,7 +62,7 @@ def stream(key, T, B=None):
     import jax
     import jax.numpy as jnp
 
-    from jlearn import datasets
+    from jlearn.learners import datasets
 
     shape = (T, 2) if B is None else (B, T, 2)
     X = jax.random.uniform(key, shape, jnp.asarray(0.0).dtype, -7.5, 7.5)
@@ -138,7 +138,7 @@ def main():
         f"cores usable by the process: {len(os.sched_getaffinity(0))} (of {os.cpu_count()}); "
         f"load average at the end {os.getloadavg()[0]:.1f} (other processes share the cores)",
         f"- jax {jax.__version__}, Python {platform.python_version()}, date {now}, code {code} "
-        "(with the working tree's jlearn/learner.py and jlearn/mlp.py)",
+        "(with the working tree's jlearn/learners/learner.py and jlearn/learners/mlp.py)",
         "- configs: " + "; ".join(f"{k}: `{v!r}`" for k, v in cfgs.items()
                                   if k in args.learners.split(",")),
         "- task: x uniform in [-7.5, 7.5]^2 dm, y = map_2d_3d_fn(x / 7.5); each stream fresh; "

@@ -144,7 +144,7 @@ def main():
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
     from lwpr_throughput import TASKS
 
-    from jlearn import datasets as ds
+    from jlearn.learners import datasets as ds
     from jlearn import lwpr
 
     task = TASKS[args.task]

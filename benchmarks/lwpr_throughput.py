@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import json
 import os
 import platform
@@ -58,7 +59,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 CROSS = dict(n_in=2, n_out=1, max_rfs=64, init_D=25.0, init_alpha=250.0, w_gen=0.2,
              diag_only=False, meta=True, meta_rate=250.0)
 # The tasks of benchmarks/lwpr_profile.py: LWPRConfig fields and the
-# jlearn.datasets generator.
+# jlearn.learners.datasets generator.
 TASKS = {
     "cross": dict(cfg=CROSS, data="cross_2d"),
     "map3": dict(cfg=dict(n_in=2, n_out=3, max_rfs=128, init_D=50.0, init_alpha=50.0, w_gen=0.2,
@@ -97,6 +98,18 @@ def parse():
 # ---------------------------------------------------------------------------
 
 
+def tree_module(*names):
+    """The first of the module `names` that the tree being timed has (where a module lives
+    moved between trees)."""
+    for name in names[:-1]:
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if not (e.name and name.startswith(e.name)):  # there, but what it imports is not
+                raise
+    return importlib.import_module(names[-1])
+
+
 def worker(args, src, part):
     import jax
 
@@ -106,8 +119,9 @@ def worker(args, src, part):
     import numpy as np
 
     sys.path.insert(0, src)
-    from jlearn import datasets as ds
-    from jlearn import lwpr
+    from jlearn import lwpr  # a name of the package in every tree
+
+    ds = tree_module("jlearn.learners.datasets", "jlearn.datasets")
 
     has_ex = hasattr(lwpr, "Execution")
 
@@ -181,7 +195,7 @@ def worker(args, src, part):
         return cfg, run, st, "/".join(map(str, np.asarray(lwpr.num_rfs(st)))), Xs, Ys
 
     if part == "c":
-        from jlearn.lwpr import fused
+        fused = tree_module("jlearn.learners.lwpr.fused", "jlearn.lwpr.fused")
 
         cfg, _, run, st, nrf, Xs, Ys = trained_cross()
         for task, cfg, run, st, nrf, Xs, Ys in (("cross", cfg, run, st, nrf, Xs, Ys),
@@ -201,7 +215,7 @@ def worker(args, src, part):
                  B=1, T=int(Xs.shape[0]), rfs=nrf, time=dt, bytes=nbytes(st),
                  hlo=compare(run(st, Xs, Ys), runc(st, Xs, Ys)))
     elif part == "f":
-        from jlearn.lwpr import fused
+        fused = tree_module("jlearn.learners.lwpr.fused", "jlearn.lwpr.fused")
 
         cfg, fit, _, st, nrf, _, _ = trained_cross()
         runb = jax.jit(jax.vmap(fit))
@@ -246,7 +260,7 @@ def worker(args, src, part):
             per_query(f"lax.scan of lwpr.{fn}", lambda s, x, fn=fn: getattr(lwpr, fn)(
                 cfg, s, x, **ex), st)
         try:
-            from jlearn.lwpr import fused
+            fused = tree_module("jlearn.learners.lwpr.fused", "jlearn.lwpr.fused")
         except ImportError:
             return
         ref = jax.jit(lambda s, X, Y: jax.lax.scan(

@@ -41,10 +41,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from machine import cpu_model  # noqa: E402
 
 from jlearn import arm as arm_lib  # noqa: E402
+from jlearn import reach_pose as rp  # noqa: E402
 from jlearn import runner  # noqa: E402
 from jlearn.protocols.reach import Reach  # noqa: E402
 from jlearn.runner import lanes as lanes_lib  # noqa: E402
-from jlearn import reach_pose as rp  # noqa: E402
 
 SIGMAS = (0.0007, 0.004, 0.008)
 

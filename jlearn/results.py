@@ -259,7 +259,7 @@ def check_drive(arrays: Mapping[str, np.ndarray], expect: Mapping[str, Any]) -> 
 
 
 def check_drive_frames(rec: Mapping[str, np.ndarray], prefix: str = "") -> List[str]:
-    """What the driving scenario makes true of one phase's frames (jlearn.drive.scenario
+    """What the driving scenario makes true of one phase's frames (jlearn.protocols.drive
     step): dtype kinds, finite poses and commands, the executed command the learner's
     prediction on autonomous frames and the teacher's on the others, training only on
     frames the teacher drove, the prediction clipped to [-1, 1], pred_valid exactly a
@@ -360,7 +360,7 @@ def summary_of(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
     reach / reach_pose: the SUMMARY_FIELDS (S, R, T) and n_overflow (S, R); a pose job with
     near-singular targets also q6_final = |joint 6| at the end of each target. drive: the
     DRIVE_SUMMARY_FIELDS of the first seed, (1, T) per phase, and rows (required): the
-    per-phase, per-seed metric rows of every seed (jlearn.drive.scenario.phase_tables).
+    per-phase, per-seed metric rows of every seed (jlearn.protocols.drive.phase_tables).
     The metadata is the full file's, plus `summary` (version, the full file's name, fields).
     """
     kind = meta.get("experiment")

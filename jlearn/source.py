@@ -2,7 +2,7 @@
 jlearn, transitively, and a hash of their contents.
 
 One code identity for a job's results (jlearn.app.identity: the files its experiment's
-module imports) and for the programs jlearn.programs keeps on disk (every file that can
+module imports) and for the programs jlearn.runner.programs keeps on disk (every file that can
 compute a number). The outside (results I/O, statistics, plots, the driving metrics, the
 reports, the app) computes no number, so editing it keeps both; where the arm module is
 among the files, its MJCF models are too (they become a program's constants).
@@ -15,16 +15,31 @@ import os
 
 ROOT = os.path.dirname(os.path.abspath(__file__))  # the jlearn package folder
 # Files and folders (relative to ROOT) that only read, write or show results.
-OUTSIDE = ("app", "results.py", "stats.py", "plots.py", "__main__.py", "report",
-           os.path.join("drive", "plots.py"), os.path.join("drive", "metrics.py"))
+OUTSIDE = ("app", "report", "results.py", "__main__.py")
+ARM = os.path.join("worlds", "arm.py")  # with it, the MJCF models beside it
+MODELS = os.path.join("worlds", "models")
 
 
 def _outside(rel: str) -> bool:
     return rel in OUTSIDE or rel.split(os.sep)[0] in OUTSIDE
 
 
+@functools.lru_cache(maxsize=None)
+def public(root: str = ROOT) -> dict:
+    """The package's public names (jlearn.PUBLIC, read from its __init__.py): name -> the
+    module it is, as parts below jlearn."""
+    with open(os.path.join(root, "__init__.py"), "rb") as fh:
+        tree = ast.parse(fh.read())
+    for node in tree.body:
+        names = [getattr(t, "id", None) for t in getattr(node, "targets", ())]
+        if isinstance(node, ast.Assign) and names == ["PUBLIC"]:
+            return {k: v.split(".")[1:] for k, v in ast.literal_eval(node.value).items()}
+    return {}
+
+
 def imports(rel: str, root: str = ROOT) -> list:
-    """The jlearn source files that the file `rel` (relative to the package root) imports."""
+    """The jlearn source files that the file `rel` (relative to the package root) imports
+    (a public name of the package, `from jlearn import lwpr`, as the module it is)."""
     pkg = rel.replace(os.sep, ".")[:-3].split(".")[:-1]  # the file's package, below jlearn
     if rel.endswith("__init__.py"):
         pkg = rel.replace(os.sep, ".").split(".")[:-2]
@@ -43,8 +58,10 @@ def imports(rel: str, root: str = ROOT) -> list:
                 continue
             names.append(base)
             names += [base + [a.name] for a in node.names]
-    found = []
+    found, aliases = [], public(root)
     for parts in names:
+        if parts and parts[0] in aliases:
+            parts = aliases[parts[0]] + parts[1:]
         for cand in (os.path.join(*parts, "__init__.py") if parts else "__init__.py",
                      os.path.join(*parts) + ".py" if parts else None):
             if cand and os.path.isfile(os.path.join(root, cand)):
@@ -80,9 +97,8 @@ def files(entry: str | None = None, arm: str | None = None) -> tuple:
             continue
         seen.add(rel)
         todo += imports(rel, ROOT)
-    if "arm.py" in seen:
-        models = os.path.join(ROOT, "models")
-        seen |= {os.path.join("models", f) for f in os.listdir(models)
+    if ARM in seen:
+        seen |= {os.path.join(MODELS, f) for f in os.listdir(os.path.join(ROOT, MODELS))
                  if f.endswith(".xml") and (arm is None or f == f"{arm}.xml")}
     return tuple(sorted(seen))
 

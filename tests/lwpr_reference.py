@@ -3,7 +3,7 @@
 A deliberately plain implementation: a Python list of RF objects per output,
 a Python list of projections per RF, loops everywhere, full N x N metric
 matrices (with diag_only only their diagonals are read or written). It shares
-no code with jlearn.lwpr; tests feed both the same streams.
+no code with jlearn.learners.lwpr; tests feed both the same streams.
 """
 
 from __future__ import annotations

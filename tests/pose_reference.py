@@ -2,7 +2,7 @@
 
 One run of lm or naive movement by movement, and the damped least-squares oracle, written
 from the document: the 7-DoF arm's kinematics as a closed-form product of joint rotations
-(the chain of jlearn/models/kuka_lwr.xml) with its geometric Jacobian, rotation vectors by
+(the chain of jlearn/worlds/models/kuka_lwr.xml) with its geometric Jacobian, rotation vectors by
 scipy, the pose noise model, eq. 5's damped system, accept / reject, forward differences,
 the per-target rules of each method, the hardware change of the tool and LWPR from
 tests/lwpr_reference.py. It shares no code with jlearn; only the random draws (initial
@@ -118,7 +118,7 @@ def tool_at(cfg, t):
 
 
 def dls_step(q, x_d, ref_R, s, damping, max_step=0.5):
-    """One damped least-squares step with the nominal arm's exact Jacobian (jlearn.ik)."""
+    """One damped least-squares step with the nominal arm's exact Jacobian (jlearn.control.ik)."""
     p, R, jp, jr = site(q)
     R_d = ref_R @ rotvec_exp(x_d[3:] / s)
     e = np.concatenate([x_d[:3] - p, s * rotvec_log(R_d @ R.T)])

@@ -19,7 +19,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from jlearn import app, programs, reach, results, source
+from jlearn import app, reach, results, source
+from jlearn.runner import programs
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
 SWEEPS = app.SWEEPS_DIR
@@ -626,24 +627,27 @@ def test_layers_nothing_imports_app():
             if not f.endswith(".py") or rel.split(os.sep)[0] == "app" or rel == "__main__.py":
                 continue
             assert "jlearn.app" not in _imports(p), rel
-    assert not any("scenario" in m for m in _imports(os.path.join(pkg, "drive", "plots.py")))
+    assert not any("protocols" in m for m in _imports(os.path.join(pkg, "report", "drive",
+                                                                   "plots.py")))
     assert "jlearn.results" in _imports(os.path.join(pkg, "report", "__init__.py"))
-    for proto in (os.path.join(pkg, "reach.py"), os.path.join(pkg, "drive", "scenario.py")):
+    for proto in (os.path.join(pkg, "reach.py"), os.path.join(pkg, "protocols", "drive.py")):
         src = open(proto).read()
         assert "savefig" not in src and "np.savez" not in src and "open(" not in src, proto
 
 
 def test_code_files_follow_each_experiments_imports():
     reach, drive = app.code_files("reach"), app.code_files("drive")
-    for f in ("reach.py", "lm.py", "arm.py", "lwpr/rule.py", "lwpr/engine.py", "models/planar3.xml"):
+    for f in ("reach.py", "control/lm.py", "worlds/arm.py", "learners/lwpr/rule.py",
+              "learners/lwpr/engine.py", "worlds/models/planar3.xml"):
         assert f in reach, f
-    for f in ("drive/scenario.py", "drive/camera.py", "gist.py", "pca.py", "lwpr/rule.py"):
+    for f in ("protocols/drive.py", "worlds/drive/camera.py", "worlds/gist.py", "worlds/pca.py",
+              "learners/lwpr/rule.py"):
         assert f in drive, f
-    assert "reach.py" not in drive and "drive/scenario.py" not in reach
+    assert "reach.py" not in drive and "protocols/drive.py" not in reach
     assert not any(f.startswith(("report", "app/")) or f == "results.py" for f in reach + drive)
     assert app.code_hash("reach") != app.code_hash("drive")
     assert app.code_files("reach", "planar3") == [f for f in reach if not f.endswith(
-        ".xml") or f == "models/planar3.xml"]
+        ".xml") or f == "worlds/models/planar3.xml"]
     with pytest.raises(ValueError, match="'nope'"):
         app.code_files("nope")
 
@@ -659,12 +663,12 @@ def test_one_code_identity_for_results_and_kept_programs(tmp_path, monkeypatch):
     source.files.cache_clear()
     try:
         every = set(source.files())
-        assert not any(f.startswith(("app/", "report/")) or f in ("results.py", "stats.py")
-                       for f in every)
+        assert not any(f.startswith(("app/", "report/")) or f == "results.py" for f in every)
         for kind in app.identity.ENTRY:
             assert set(app.code_files(kind)) <= every, kind
         before = source.digest(), app.code_hash("reach"), app.code_hash("drive")
-        for rel in ("report/__init__.py", "app/jobs.py", "stats.py"):
+        for rel in ("report/__init__.py", "app/jobs.py", "report/stats.py",
+                    "report/drive/metrics.py"):
             with open(pkg / rel, "a") as fh:
                 fh.write("\n# edited\n")
         assert (source.digest(), app.code_hash("reach"), app.code_hash("drive")) == before

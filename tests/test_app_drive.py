@@ -13,7 +13,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from jlearn import app, results
-from jlearn.drive import scenario
+from jlearn.protocols import drive as scenario
 
 ROOT = os.path.dirname(app.CONFIG_DIR)
 
@@ -275,7 +275,7 @@ def test_cli_runs_a_tiny_scenario_end_to_end(tmp_path):
     """`jlearn experiment=drive` end to end on tiny phases (a 32-pixel camera, PCA 8): the
     job's files, the car's motion (speed x dt per frame, on the lane), each phase's modes
     and training, the metrics table recomputed from the frames, and resume."""
-    from jlearn.drive import operator
+    from jlearn.worlds.drive import operator
 
     job = tmp_path / "job"
     args = [sys.executable, "-m", "jlearn", *TINY_DRIVE, f"hydra.run.dir={job}"]

@@ -153,7 +153,8 @@ def test_a_job_folder_name_too_long_for_the_file_system_is_named(tmp_path):
 
 
 def test_bootstrap_resamples_are_bounded_everywhere(capsys):
-    from jlearn import report, stats
+    from jlearn import report
+    from jlearn.report import stats
 
     with pytest.raises(app.ConfigError, match=r"report.n_boot must be in \[1, 10000000\]"):
         _check(["report.n_boot=20000000"])

@@ -1,4 +1,4 @@
-"""jlearn.arm against closed-form planar kinematics (float64 NumPy references)."""
+"""jlearn.worlds.arm against closed-form planar kinematics (float64 NumPy references)."""
 
 import math
 import os
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import arm as A
+from jlearn.worlds import arm as A
 
 LINKS = np.array([3.0, 2.5, 2.0])
 

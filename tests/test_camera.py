@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jlearn.drive import camera, track
+from jlearn.worlds.drive import camera, track
 
 CAM = camera.CameraConfig()
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn.drive import car, teacher, track
+from jlearn.worlds.drive import car, teacher, track
 
 CFG = car.CarConfig()
 TCFG = teacher.TeacherConfig()

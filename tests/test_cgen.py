@@ -1,4 +1,4 @@
-"""jlearn.cgen: C++ written from a traced function equals XLA's evaluation.
+"""jlearn.codegen.cgen: C++ written from a traced function equals XLA's evaluation.
 
 Each function is written out element by element, built, and run over inputs
 that include signed zeros, infinities and NaN: exact operations must give
@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from jax import lax
 
-from jlearn import cgen
-from jlearn import scalarize as sc
+from jlearn.codegen import cgen
+from jlearn.codegen import scalarize as sc
 
 VALUES = [-np.inf, -1e30, -3.7, -2.5, -1.0, -0.5, -0.0, 0.0, 0.5, 1.0, 1.5, 2.5, 3.0, 1e30,
           np.inf, np.nan]

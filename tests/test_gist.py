@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import gist
+from jlearn.worlds import gist
 
 CFG = gist.GistConfig()
 GIST = jax.jit(gist.gist, static_argnums=0)

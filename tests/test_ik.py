@@ -1,4 +1,5 @@
-"""jlearn.ik: damped least squares with the true Jacobian, and near-singular targets (kuka_lwr)."""
+"""jlearn.control.ik: damped least squares with the true Jacobian, and near-singular targets
+(kuka_lwr)."""
 
 import math
 
@@ -9,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jlearn import arm as A
-from jlearn import ik
+from jlearn.control import ik
+from jlearn.worlds import arm as A
 
 ROT_SCALE = 0.2
 REF_R = Rotation.from_rotvec([0.1, 0.4, -0.3]).as_matrix()

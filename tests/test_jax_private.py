@@ -1,5 +1,5 @@
-"""jlearn.jax_private: what each JAX private API gives on a supported version, and that a
-JAX it does not know makes jlearn.programs fall back to plain jax.jit (nothing kept, the
+"""jlearn.runner.jax_private: what each JAX private API gives on a supported version, and that a
+JAX it does not know makes jlearn.runner.programs fall back to plain jax.jit (nothing kept, the
 same numbers) rather than key or load programs wrongly."""
 
 import jax
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import jax_private, programs
+from jlearn.runner import jax_private, programs
 
 
 def test_version_parse():

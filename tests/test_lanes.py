@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import lwpr, runner
+from jlearn import runner
+from jlearn.learners import lwpr
 from jlearn.runner import lanes
 
 

@@ -1,5 +1,5 @@
 """The learner interface: each learner against the contract, LWPR against
-jlearn.lwpr itself, the MLP against a float64 NumPy forward pass, closed
+jlearn.learners.lwpr itself, the MLP against a float64 NumPy forward pass, closed
 forms of its readiness rule and an online fit."""
 
 import jax
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import datasets, learner, lwpr, mlp
+from jlearn.learners import datasets, learner, lwpr, mlp
 
 N_IN, N_OUT = 2, 3
 

@@ -1,4 +1,4 @@
-"""jlearn.lm against closed forms, NumPy solves and scipy's MINPACK LM."""
+"""jlearn.control.lm against closed forms, NumPy solves and scipy's MINPACK LM."""
 
 import math
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from jlearn import arm as A
-from jlearn import lm
+from jlearn.control import lm
+from jlearn.worlds import arm as A
 
 LINKS = np.array([3.0, 2.5, 2.0])
 TRANSFORMS = [pytest.param(jax.jit, id="jit"), pytest.param(lambda f: f, id="eager")]

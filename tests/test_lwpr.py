@@ -1,4 +1,4 @@
-"""Tests of jlearn.lwpr against the float64 NumPy reference (tests/lwpr_reference.py),
+"""Tests of jlearn.learners.lwpr against the float64 NumPy reference (tests/lwpr_reference.py),
 finite differences and the figures of docs/lwpr-algorithm.md."""
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import datasets as ds
-from jlearn import lwpr
-from jlearn.lwpr import engine
+from jlearn.learners import datasets as ds
+from jlearn.learners import lwpr
+from jlearn.learners.lwpr import engine
 
 sys.path.insert(0, os.path.dirname(__file__))
 from lwpr_reference import RefLWPR  # noqa: E402

@@ -1,4 +1,4 @@
-"""The fused fit kernels (jlearn.lwpr.fused) against lwpr.fit on the CPU.
+"""The fused fit kernels (jlearn.learners.lwpr.fused) against lwpr.fit on the CPU.
 
 lwpr.fit matches the float64 reference library (test_lwpr.py); here the fused
 kernels in float64, the C++ one ("cpu") and the Pallas one interpreted
@@ -19,9 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import datasets as ds
-from jlearn import lwpr
-from jlearn.lwpr import fused
+from jlearn.learners import datasets as ds
+from jlearn.learners import lwpr
+from jlearn.learners.lwpr import fused
 
 CROSS = dict(n_in=2, init_D=25.0, init_alpha=250.0, w_gen=0.2, diag_only=False, meta=True,
              meta_rate=250.0)
@@ -438,8 +438,9 @@ KEPT = textwrap.dedent("""
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import tests.test_lwpr_fused as t
-    from jlearn import lwpr, programs
-    from jlearn.lwpr import fused
+    from jlearn.learners import lwpr
+    from jlearn.learners.lwpr import fused
+    from jlearn.runner import programs
     cfg = t._small()
     ks = fused.to_kstate(cfg, lwpr.init(cfg))
     f = programs.jit(t._kept_update, static_argnums=0)
@@ -451,7 +452,7 @@ KEPT = textwrap.dedent("""
 
 @ON_CPU
 def test_a_kept_program_with_the_cpu_kernel_loads_in_a_new_process(tmp_path):
-    """jlearn.programs keeps a program that calls the C++ kernel; a new process
+    """jlearn.runner.programs keeps a program that calls the C++ kernel; a new process
     registers the built kernels and loads it without tracing (not compiling it
     again), with the same result."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -69,7 +69,7 @@ def test_every_package_config_and_sweep_file_is_declared():
         files = [p for p in (ROOT / folder).rglob("*") if p.is_file()]
         assert files and all(
             str(Path(pkg, p.relative_to(ROOT / folder))) in shipped for p in files), folder
-    assert "jlearn/models/planar3.xml" in shipped and "jlearn/configs/config.yaml" in shipped
+    assert "jlearn/worlds/models/planar3.xml" in shipped and "jlearn/configs/config.yaml" in shipped
 
 
 def test_the_app_finds_configs_and_sweeps_in_a_package_or_a_checkout(tmp_path):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import pca
+from jlearn.worlds import pca
 
 N, D = 60, 7
 

@@ -1,4 +1,4 @@
-"""jlearn.pose against scipy.spatial.transform.Rotation (float64) and finite differences."""
+"""jlearn.worlds.pose against scipy.spatial.transform.Rotation (float64) and finite differences."""
 
 import math
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jlearn import pose as P
+from jlearn.worlds import pose as P
 
 
 def _rotvecs():

@@ -1,4 +1,4 @@
-"""jlearn.programs: executables kept on disk equal jax.jit's, load without tracing, and are
+"""jlearn.runner.programs: executables kept on disk equal jax.jit's, load without tracing, and are
 keyed by everything that determines them."""
 
 import dataclasses
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import programs
+from jlearn.runner import programs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +119,7 @@ SCRIPT = textwrap.dedent("""
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import tests.test_programs as t
-    from jlearn import programs
+    from jlearn.runner import programs
     f = programs.jit(t._solve, static_argnums=0) if sys.argv[2] == "kept" else \\
         jax.jit(t._solve, static_argnums=0)
     out = f(t.Cfg(), *t._args())

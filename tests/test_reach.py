@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 
 import reach_reference as ref
-from jlearn import arm as arm_lib
-from jlearn import lwpr
-from jlearn import learner, reach, runner
+from jlearn import reach, runner
+from jlearn.learners import learner
+from jlearn.learners import lwpr
 from jlearn.protocols import reach as protocol
 from jlearn.runner import runs as run_mod
+from jlearn.worlds import arm as arm_lib
 
 planar_fk = ref.planar_fk
 
@@ -404,8 +405,8 @@ GOLDEN = os.path.join(os.path.dirname(__file__), "data", "reach_lwpr_golden.npz"
                     "sin, cos and exp, other orders of sums), which these exploring runs carry "
                     "into other movement counts (8 of the 144 on an H200)")
 def test_lwpr_through_the_learner_interface_keeps_its_numbers(learnt):
-    """The protocol calls jlearn.learner only; with learner=lwpr every array of these runs
-    equals the one recorded from the protocol that called jlearn.lwpr directly
+    """The protocol calls jlearn.learners.learner only; with learner=lwpr every array of these runs
+    equals the one recorded from the protocol that called jlearn.learners.lwpr directly
     (tests/data/reach_lwpr_golden.npz, this config, keys and sigmas)."""
     cfg, r = learnt
     assert cfg.learner == "lwpr"

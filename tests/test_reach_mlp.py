@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import reach_reference as ref
-from jlearn import learner, mlp, reach, results
+from jlearn import reach, results
+from jlearn.learners import learner, mlp
 from jlearn.protocols import reach as protocol
 
 KEYS = jax.random.split(jax.random.PRNGKey(42), 2)

@@ -1,6 +1,6 @@
 """jlearn.reach_pose: the pose protocol's draws, accounting, hardware change and oracle.
 
-References: the arm's own kinematics (jlearn.arm, itself tested against a DH chain), a
+References: the arm's own kinematics (jlearn.worlds.arm, itself tested against a DH chain), a
 tool offset moved by hand along the flange axis, the movement accounting of the planar
 protocol (one movement per probe, trial or initial guess; every movement one learner
 update). Configs are tiny (4 targets); the 7-DoF programs still take a minute or more to
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jlearn import arm as A
 from jlearn import reach_pose as rp
 from jlearn import runner
 from jlearn.protocols import pose as pose_task
 from jlearn.protocols.reach import Reach
 from jlearn.runner import runs as run_mod
+from jlearn.worlds import arm as A
 
 TINY = dict(cluster_angles=(-35.0, 35.0), n_per_cluster=2, max_moves=30, n_init=10,
             oracle_iterations=20, lwpr=dict(max_rfs=32))

@@ -1,4 +1,4 @@
-"""jlearn.reach_pose and jlearn.ik against tests/pose_reference.py, movement for movement.
+"""jlearn.reach_pose and jlearn.control.ik against tests/pose_reference.py, movement for movement.
 
 The reference is a float64 NumPy twin of the pose protocol (closed-form kinematics of the
 LWR chain, scipy rotation vectors, the reference LWPR); it shares only the JAX random
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import pose_reference as ref
-from jlearn import arm as A
-from jlearn import ik
 from jlearn import reach_pose as rp
+from jlearn.control import ik
+from jlearn.worlds import arm as A
 
 SMALL = dict(cluster_angles=(-35.0, 35.0), n_per_cluster=2, max_moves=40, n_init=10,
              oracle_iterations=30, lwpr=dict(max_rfs=32))

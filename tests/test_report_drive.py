@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from jlearn.drive import metrics, plots
-from jlearn.drive.scenario import DriveConfig, Phase
+from jlearn.protocols.drive import DriveConfig, Phase
+from jlearn.report.drive import metrics, plots
 
 
 def _row(phase, seed, **kw):
@@ -121,8 +121,9 @@ def test_animation_of_a_seed_is_a_small_gif(tmp_path):
     around each event, every stride-th), the camera rendered from the poses; under 1 MB."""
     from PIL import Image
 
-    from jlearn.drive import camera, scenario, track, worlds
+    from jlearn.protocols import drive as scenario
     from jlearn.report import drive as drive_report
+    from jlearn.worlds.drive import camera, track, worlds
 
     import jax.numpy as jnp
 

@@ -1,4 +1,4 @@
-"""jlearn.scalarize: a function evaluated element by element equals the function
+"""jlearn.codegen.scalarize: a function evaluated element by element equals the function
 vmapped over the lanes."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jlearn import scalarize as sc
+from jlearn.codegen import scalarize as sc
 
 L = 5  # lanes
 

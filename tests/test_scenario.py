@@ -17,12 +17,14 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import pdist
 
-from jlearn import gist
-from jlearn.drive import metrics, operator, scenario, track
-from jlearn.drive.operator import AUTONOMOUS as A
-from jlearn.drive.operator import CORRECTION as C
-from jlearn.drive.operator import MANUAL as M
-from jlearn.drive.scenario import DriveConfig, Phase
+from jlearn.protocols import drive as scenario
+from jlearn.protocols.drive import DriveConfig, Phase
+from jlearn.report.drive import metrics
+from jlearn.worlds import gist
+from jlearn.worlds.drive import operator, track
+from jlearn.worlds.drive.operator import AUTONOMOUS as A
+from jlearn.worlds.drive.operator import CORRECTION as C
+from jlearn.worlds.drive.operator import MANUAL as M
 
 # --------------------------------------------------------------------------
 # Operator

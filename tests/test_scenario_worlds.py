@@ -14,11 +14,14 @@ import jax
 import numpy as np
 import pytest
 
-from jlearn import gist, learner, mlp
-from jlearn.drive import camera, metrics, scenario, worlds
-from jlearn.drive.operator import AUTONOMOUS as A
-from jlearn.drive.operator import MANUAL as M
-from jlearn.drive.scenario import DriveConfig, Phase
+from jlearn.learners import learner, mlp
+from jlearn.protocols import drive as scenario
+from jlearn.protocols.drive import DriveConfig, Phase
+from jlearn.report.drive import metrics
+from jlearn.worlds import gist
+from jlearn.worlds.drive import camera, worlds
+from jlearn.worlds.drive.operator import AUTONOMOUS as A
+from jlearn.worlds.drive.operator import MANUAL as M
 
 RANGES = worlds.WorldRanges(world="random", max_grid=3, tiles=(8, 9), corners=(4, 6),
                             straight_tiles=(0, 1), lane_width=(0.45, 0.5), px_per_m=40.0,

@@ -1,4 +1,4 @@
-"""jlearn.stats against hand computations and scipy.stats on the same data."""
+"""jlearn.report.stats against hand computations and scipy.stats on the same data."""
 
 import math
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats as st
 
-from jlearn import stats
+from jlearn.report import stats
 
 
 def test_last_n_slice():

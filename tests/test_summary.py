@@ -192,7 +192,7 @@ def test_figures_are_saved_as_small_palette_pngs_that_keep_their_colours(tmp_pat
     from matplotlib.colors import to_rgb
     from PIL import Image
 
-    from jlearn import plots
+    from jlearn.report import plots
 
     def figure():
         fig, ax = plt.subplots(figsize=(6, 4))

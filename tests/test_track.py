@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.spatial
 
-from jlearn.drive import track
+from jlearn.worlds.drive import track
 
 
 @pytest.fixture(scope="module")

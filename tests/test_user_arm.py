@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from jlearn import app
-from jlearn import arm as arm_lib
 from jlearn import reach_pose as rp
 from jlearn.protocols import pose as pose_task
+from jlearn.worlds import arm as arm_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARM6 = os.path.join(ROOT, "tests", "data", "arm6.xml")

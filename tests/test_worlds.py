@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.spatial
 
-from jlearn.drive import camera, car, teacher, track, worlds
+from jlearn.worlds.drive import camera, car, teacher, track, worlds
 
 RANDOM = worlds.WorldRanges(world="random", px_per_m=20.0)
 

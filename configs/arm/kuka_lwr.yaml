@@ -1,4 +1,4 @@
-# A 7-DoF arm with the KUKA LWR 4+ kinematic structure (jlearn/models/kuka_lwr.xml): metres,
+# A 7-DoF arm with the KUKA LWR 4+ kinematic structure (jlearn/worlds/models/kuka_lwr.xml): metres,
 # every joint clipped to its MJCF range, tool site 0.10 m beyond the flange. For the pose
 # experiment (experiment=reach_pose).
 defaults:

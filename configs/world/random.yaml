@@ -1,5 +1,5 @@
 # @package experiment.world
-# One world per seed drawn from ranges (jlearn.drive.worlds.WorldRanges; each range is
+# One world per seed drawn from ranges (jlearn.worlds.drive.worlds.WorldRanges; each range is
 # experiment.world.<field>, e.g. experiment.world.lane_width=[0.4,0.5]): track layout from a
 # family of rectilinear circuits (corner count, straights, lane width), ground and road looks,
 # marker kinds and spacing, lighting and contrast, camera height and pitch jitter, teacher noise

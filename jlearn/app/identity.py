@@ -21,7 +21,7 @@ from jlearn.app.schemas import experiment_kind
 NEUTRAL_KEYS = ("hydra", "progress", "report", "jax", "resume", "out", "sweep_name",
                 "lock_timeout", "lanes")
 # The module that computes each experiment's numbers; its code is what it imports of jlearn.
-ENTRY = {"reach": "reach.py", "drive": os.path.join("drive", "scenario.py"),
+ENTRY = {"reach": "reach.py", "drive": os.path.join("protocols", "drive.py"),
          "reach_pose": "reach_pose.py"}
 
 

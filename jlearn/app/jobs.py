@@ -304,7 +304,7 @@ def run_reach_pose(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
 def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
     """The driving scenario, seeds vmapped: frame records -> drive_raw.npz, then its tables
     and figures (jlearn.report.drive)."""
-    from jlearn.drive import scenario
+    from jlearn.protocols import drive as scenario
     from jlearn.report import drive as drive_report
 
     dcfg = to_drive_config(cfg)

@@ -19,8 +19,9 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-from jlearn import plain, stats
+from jlearn import plain
 from jlearn.app.paths import job_dir_name
+from jlearn.report import stats
 
 
 class ConfigError(ValueError):
@@ -255,7 +256,7 @@ def _experiment_class(kind: str) -> type:
         from jlearn import reach_pose
 
         return reach_pose.PoseConfig
-    from jlearn.drive import scenario
+    from jlearn.protocols import drive as scenario
 
     return scenario.DriveConfig
 

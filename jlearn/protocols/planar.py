@@ -2,7 +2,7 @@
 
 Sections 3.1 and 4.1 of the chapter; every value and default in docs/reach-protocol.md.
 A measurement is the tip's (x, y) plus Gaussian noise of std sigma per coordinate; a target
-is reached when the measured error |x_d - x| <= tol. The learner (jlearn.learner; LWPR, the
+is reached when the measured error |x_d - x| <= tol. The learner (jlearn.learners.learner; LWPR, the
 chapter's, or an online MLP) maps measured tip positions to joint angles. The movement state
 machine is jlearn.protocols.reach's; runs go through jlearn.runner.
 """
@@ -17,11 +17,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jlearn import arm as arm_lib
-from jlearn import learner as learner_lib
-from jlearn import lwpr
-from jlearn import mlp
+from jlearn.learners import learner as learner_lib
+from jlearn.learners import lwpr
+from jlearn.learners import mlp
 from jlearn.protocols import reach as protocol
+from jlearn.worlds import arm as arm_lib
 
 LEARNERS = ("lwpr", "mlp")
 N_IN = 2  # the learner's input: the measured tip position (x, y)
@@ -160,7 +160,7 @@ class ReachConfig(protocol.Task):
         return self.lwpr
 
     def learner_config(self, execution: lwpr.Execution | None = None):
-        """The static config of the learner interface (jlearn.learner): LWPR with this
+        """The static config of the learner interface (jlearn.learners.learner): LWPR with this
         experiment's cutoff, executing as `execution` (None: the library's default), or
         the MLP."""
         if self.learner == "mlp":

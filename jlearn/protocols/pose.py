@@ -6,31 +6,31 @@ hardware changes", and desired poses near the wrist singularity (joints 5 and 7 
 parallel). The protocol is the planar one (docs/reach-protocol.md) carried over to poses;
 the choices it adds are fields of `PoseConfig` and are read in docs/reach_pose.md:
 
-- A measured pose is the 6-vector x = [p, rot_scale * log(ref_R^T R)] (jlearn.arm.pose):
+- A measured pose is the 6-vector x = [p, rot_scale * log(ref_R^T R)] (jlearn.worlds.arm.pose):
   the tool position (m) and its rotation vector relative to ref_R, the tool orientation at
   `init_center`, scaled by rot_scale (m per rad) so that both halves share one unit.
 - Noise: sigma (traced, m) on each position coordinate, and a random turn of the tool frame
-  whose rotation vector has std sigma / rot_scale per axis (jlearn.arm.add_pose_noise):
+  whose rotation vector has std sigma / rot_scale per axis (jlearn.worlds.arm.add_pose_noise):
   both halves of the measured 6-vector get the same spread in metres.
 - Reached when the measured position error <= tol and the measured angle error (the angle
   of the rotation between measured and desired orientation) <= tol_angle.
-- The learner (jlearn.learner interface; LWPR by default) learns measured pose (6) ->
+- The learner (jlearn.learners.learner interface; LWPR by default) learns measured pose (6) ->
   commanded joint angles (7). LM works on r = x_d - x (6-D), with J = dx/dq from forward
   differences (7 probe movements), from the model (J = pinv(G), G = dq/dx of the learnt
   inverse), or from the simulator (`jacobian: true`, a diagnostic). Methods lm, naive,
   integrated and the per-target state machine are the planar protocol's: one loop
   iteration is one arm movement; each movement trains the learner.
-- Joints are clipped to their MJCF range (jlearn.arm.wrap).
+- Joints are clipped to their MJCF range (jlearn.worlds.arm.wrap).
 - Targets: `n_clusters` clusters of reachable poses; cluster c's centre configuration is
   init_center with joint 1 turned by cluster_angles[c] (deg) and every other joint moved
   by U(-cluster_jitter, cluster_jitter) rad, its points that centre plus
   U(-cluster_halfwidth, cluster_halfwidth) per joint (clipped to the joint ranges); the
   desired pose is the pose of that configuration. `singular` sets joint 6 of every target
   to U(-singular_angle, singular_angle): joint 6's angle is the angle between the axes of
-  joints 5 and 7 (jlearn.ik.near_singular_pose).
+  joints 5 and 7 (jlearn.control.ik.near_singular_pose).
 - Recalibration: from target `change_at` on, the arm's tool offset (`change: tool`) or a
   link length (`change: link4`, ...) is `change_value` metres.
-- Oracle: damped least squares with the true Jacobian of the nominal arm (jlearn.ik.dls_ik,
+- Oracle: damped least squares with the true Jacobian of the nominal arm (jlearn.control.ik.dls_ik,
   noise-free), visiting the same targets in order from its own last solution; it stands
   for a geometric solver shipped with the arm. Recorded beside every run.
 
@@ -48,10 +48,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jlearn import arm as arm_lib
-from jlearn import ik, learner, lwpr
-from jlearn import pose as so3
+from jlearn.control import ik
+from jlearn.learners import learner, lwpr
 from jlearn.protocols import reach as protocol
+from jlearn.worlds import arm as arm_lib
+from jlearn.worlds import pose as so3
 
 # What a hardware change alters: the tool offset, or the distance of a body from its parent
 # (kuka_lwr: link2 = d1, link4 = d3, link6 = d5, flange = d7).
@@ -259,7 +260,7 @@ class PoseConfig(protocol.Task):
         object.__setattr__(self, "_derived", out)
 
     def learner_config(self, execution: lwpr.Execution | None = None) -> learner.LWPRLearner:
-        """The learner of this experiment (jlearn.learner interface), executing as
+        """The learner of this experiment (jlearn.learners.learner interface), executing as
         `execution` (None: the library's default)."""
         return learner.LWPRLearner(self.lwpr, cutoff=self.cutoff, execution=execution)
 

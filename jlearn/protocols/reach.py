@@ -29,10 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jlearn import arm as arm_lib
-from jlearn import learner as learner_lib
-from jlearn import lm
-from jlearn import lwpr
+from jlearn.control import lm
+from jlearn.learners import learner as learner_lib
+from jlearn.learners import lwpr
+from jlearn.worlds import arm as arm_lib
 
 METHODS = ("lm", "naive", "integrated")
 JACOBIANS = ("hybrid", "hybrid_once", "model", "broyden", "true")
@@ -81,7 +81,7 @@ class Task:
     the methods the protocol calls, which each task defines:
 
     - arm_model(): the simulated arm (cached);
-    - learner_config(execution): the learner (jlearn.learner interface);
+    - learner_config(execution): the learner (jlearn.learners.learner interface);
     - constants(): a pytree of the run's constants (the pose task's reference orientation);
     - draw_targets(key, ctx): (T, N_IN) desired measurements in visiting order;
     - measure(ctx, t, q, key_pre, key_run, is_pre, sigma) -> (x, x_true, aux): a movement's

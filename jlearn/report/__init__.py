@@ -35,7 +35,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from jlearn import results, stats
+from jlearn import results
+from jlearn.report import stats
 
 RESULTS_FILE = results.RESULTS_FILE
 METHOD_ORDER = ("lm", "naive", "integrated", "integrated_once", "integrated_model",
@@ -112,7 +113,7 @@ def find_results(paths: Sequence[str]) -> List[str]:
 def drive_config(meta: Dict):
     """The `scenario.DriveConfig` a driving job ran with, from its metadata."""
     from jlearn import plain
-    from jlearn.drive import scenario
+    from jlearn.protocols import drive as scenario
 
     try:
         return plain.build(scenario.DriveConfig, meta["config"])
@@ -134,7 +135,7 @@ def _load_full(path: str):
         arrays, meta = results.validate(path)
     rows = None
     if kind == "drive":
-        from jlearn.drive import scenario
+        from jlearn.protocols import drive as scenario
         from jlearn.report import drive
 
         try:
@@ -457,7 +458,7 @@ def unique_names(stems: Sequence[str]) -> List[str]:
 
 
 def _plots(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
-    from jlearn import plots
+    from jlearn.report import plots
 
     made = []
     caps = sorted({c.max_moves for c in cells})

@@ -29,7 +29,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from jlearn import results, stats
+from jlearn import results
+from jlearn.report import stats
 from jlearn.report import (ALPHA, ReportError, check_numbers, check_out, find_results, load_job,
                            run_test, to_markdown, unique_names, write_atomically, write_csv,
                            write_markdown)
@@ -320,7 +321,7 @@ def _figures(cells: Sequence[Cell], out_dir: str, last_n: int) -> List[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jlearn import plots
+    from jlearn.report import plots
 
     made = []
     by_noise: Dict[str, List[Cell]] = {}

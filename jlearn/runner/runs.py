@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jlearn import lwpr
-from jlearn import programs
+from jlearn.learners import lwpr
 from jlearn.runner import lanes as lanes_lib
+from jlearn.runner import programs
 
 CHUNK_MOVES = 256  # steps of every lane per compiled chunk of run_batch
 
@@ -203,7 +203,7 @@ def run_batch(protocol, keys, sigmas, progress: Callable[[int, int], None] | Non
     The host drives the batched step loop in compiled chunks of up to `chunk` steps of
     every lane while any lane has work left; the programs (one set per (protocol, S, R);
     sigma and chunk traced, so new noise levels do not recompile) carry no host callbacks,
-    so JAX's persistent compilation cache can keep them, and jlearn.programs keeps their
+    so JAX's persistent compilation cache can keep them, and jlearn.runner.programs keeps their
     executables for a later process to load untraced. Looped lanes on a CPU split into one
     group of runs per core, each driven from its own host thread (lanes.drive; the numbers
     do not depend on it). progress(done_min, total) is called between chunks when the

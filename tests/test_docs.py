@@ -40,8 +40,9 @@ _QUOTED = r'"([^"]+)"'
 # After a cited name: , "Heading" [, step X]  |  step X
 _AFTER_NAME = re.compile(r'\s*,\s*' + _QUOTED + r'(?:\s*,\s*steps?\s+' + _LABELS + ')?'
                          r'|\s*,?\s*steps?\s+' + _LABELS)
-# The file's own document: (doc, "Heading"[, step X]) and (doc | protocol)[,] [update] step X
-_OWN_QUOTED = re.compile(r'\b(?:doc|protocol),\s*' + _QUOTED
+# The file's own document: (doc, "Heading"[, step X]) (a parenthesis, not a call's arguments:
+# f(protocol, "loop")) and (doc | protocol)[,] [update] step X
+_OWN_QUOTED = re.compile(r'(?<![\w.])\((?:doc|protocol),\s*' + _QUOTED
                          + r'(?:\s*,\s*steps?\s+' + _LABELS + ')?')
 _STEP = re.compile(r"\b[Ss]teps?\s+" + _LABELS)
 _HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")
@@ -238,7 +239,8 @@ def test_parser_reads_the_citation_forms(tmp_path):
     (pkg / "__init__.py").write_text('"""Implements docs/algo.md."""\n')
     good = pkg / "good.py"
     good.write_text('"""The rule (docs/algo.md,\n"Parameters and defaults"); steps 3a-3b."""\n'
-                    "# Step 2: activations (doc, step 3)\nx = 0.05  # a step 0.05 apart\n")
+                    "# Step 2: activations (doc, step 3)\nx = 0.05  # a step 0.05 apart\n"
+                    "y = run(protocol, \"loop\")  # (doc, \"Parameters and defaults\")\n")
     other = pkg / "other.py"  # names no document: its package's
     other.write_text("# (doc, step 9) and algo.md, \"Missing heading\"\n"
                      "# Step 3c: not in the doc\nsee = 'nowhere.md'\n"
@@ -248,8 +250,8 @@ def test_parser_reads_the_citation_forms(tmp_path):
     names, sections = citations(good, good.read_text(), tmp_path)
     assert names == ["docs/algo.md"]
     assert sorted((k, lab) for _, k, lab, _ in sections) == [
-        ("heading", "Parameters and defaults"), ("step", "2"), ("step", "3"), ("step", "3a"),
-        ("step", "3b")]
+        ("heading", "Parameters and defaults"), ("heading", "Parameters and defaults"),
+        ("step", "2"), ("step", "3"), ("step", "3a"), ("step", "3b")]
     bad = problems([other], tmp_path)
     assert len(bad) == 4, bad
     assert any("nowhere.md" in b for b in bad)

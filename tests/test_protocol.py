@@ -7,6 +7,7 @@ fused LWPR kernel (the default) the same movements, errors equal up to the kerne
 rounding; and the protocol's parts (init / step / done / result) run one run the way `run`
 does."""
 
+import dataclasses
 import os
 
 import jax
@@ -113,5 +114,30 @@ def test_protocol_parts_run_one_run_as_run_does():
         got = jax.jit(p.result)(s, key)
     want = runner.run(p, key, 0.03, fused=False)
     assert n == cfg.n_init + int(np.sum(got.moves))  # one step per movement
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow
+def test_a_machine_without_a_compiler_runs_the_experiment_on_the_xla_path(monkeypatch, capsys,
+                                                                          tmp_path):
+    """CXX naming no program and no c++ on the PATH: a learning run (fused by default) says
+    why in one line and gives the arrays of lwpr's XLA path bit for bit. (A config of its
+    own, so that no earlier test's compiled program answers.)"""
+    from jlearn.learners import learner
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the C++ kernel's fallback")
+    cfg = dict(golden._configs("planar"))["integrated-hybrid"]
+    cfg = dataclasses.replace(cfg, max_moves=29)
+    key = jax.random.PRNGKey(11)
+    want = reach.run(cfg, key, 0.03, fused=False)
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv("PATH", str(tmp_path))
+    learner._say.cache_clear()
+    capsys.readouterr()
+    got = reach.run(cfg, key, 0.03)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "XLA path" in err[0] and "no-such-compiler" in err[0], err
     for a, b in zip(got, want):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

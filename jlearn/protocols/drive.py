@@ -766,13 +766,13 @@ def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None,
     if parts == 1:
         outs = [advance(0, *groups[0], 0)]
     else:
-        # the first chunk of group 0 compiles the program before the threads start
+        # the first chunk of group 0 compiles the program before the threads start, and
+        # runs beside them (dispatched without waiting for its result)
         c0, r0 = fn(cfg, lc, cfg.chunk, groups[0][0], per, groups[0][1], demo, learn)
-        first = [jax.tree_util.tree_map(np.asarray, r0)]
         starts = [(groups[0][0], c0, 1)] + [(w, c, 0) for w, c in groups[1:]]
         with ThreadPoolExecutor(parts) as pool:
             outs = list(pool.map(lambda a: advance(a[0], *a[1]), enumerate(starts)))
-        outs[0] = (outs[0][0], first + outs[0][1])
+        outs[0] = (outs[0][0], [jax.tree_util.tree_map(np.asarray, r0)] + outs[0][1])
     axis = 1 if batched else 0
     recs = [{k: np.concatenate([r[k] for r in o[1]], axis=axis) for k in o[1][0]}
             for o in outs]

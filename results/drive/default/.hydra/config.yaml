@@ -2,6 +2,7 @@ experiment:
   name: drive
   seeds: 1
   seed: 0
+  first_seed: 0
   layout: chapter
   px_per_m: 200.0
   texture_seed: 0
@@ -42,6 +43,11 @@ experiment:
     normalize: true
     filter_chunk: 1
     vmap_sequential: false
+    sample_steps:
+    - 2
+    - 2
+    - 4
+    - 4
   operator:
     takeover_frac: 0.6
     correction_s: 3.0
@@ -50,6 +56,68 @@ experiment:
   pca_dim: 32
   pca_laps: 1.0
   w_ref: 0.02
+  world:
+    world: chapter
+    max_grid: 6
+    tiles:
+    - 8
+    - 36
+    corners:
+    - 4
+    - 12
+    straight_tiles:
+    - 0
+    - 4
+    directions:
+    - cw
+    - ccw
+    lane_width:
+    - 0.4
+    - 0.6
+    tile_size: 1.0
+    min_turn_radius: 0.43301270189221935
+    looks:
+    - indoor
+    - outdoor
+    - asphalt
+    markers:
+    - a
+    - b
+    - none
+    level_jitter: 15.0
+    noise_scale:
+    - 0.7
+    - 1.4
+    marker_spacing:
+    - 0.2
+    - 0.5
+    px_per_m: 200.0
+    margin: 2.0
+    gain:
+    - 0.8
+    - 1.2
+    offset:
+    - -20.0
+    - 20.0
+    gamma:
+    - 0.8
+    - 1.25
+    d_height:
+    - -0.02
+    - 0.02
+    d_pitch_deg:
+    - -2.0
+    - 2.0
+    teacher_noise_std:
+    - 0.03
+    - 0.08
+    start_s:
+    - 0.0
+    - 0.2
+    start_lateral_std: 0.02
+    start_yaw_std: 0.03
+    max_corners: 32
+    max_tries: 2000
   pred_cutoff: 0.001
   phases:
   - name: cw
@@ -106,6 +174,7 @@ experiment:
     look: indoor
     markers: a
     place: auto
+  laps_scale: 1.0
   start_s: 0.0
   jitter_s: 0.2
   jitter_lat: 0.02
@@ -115,6 +184,7 @@ arm:
   name: planar3
   limits: null
   wrap: all
+  tip_site: null
 method:
   name: integrated
   method: integrated
@@ -126,6 +196,8 @@ method:
   fd_lam_reset: false
   ascent_steps: 8
   bisect_steps: 8
+learner:
+  name: lwpr
 lwpr:
   max_rfs: 200
   norm_in: 1.0
@@ -147,6 +219,21 @@ lwpr:
   kernel: gaussian
   max_proj: 8
   prune_rule: wider
+mlp:
+  hidden:
+  - 64
+  - 64
+  activation: tanh
+  optimizer: adam
+  learning_rate: 0.003
+  steps_per_sample: 4
+  window: 1024
+  batch: 32
+  ensemble: 4
+  norm_in: 1.0
+  norm_out: 1.0
+  radius: 0.05
+  seed: 0
 noise:
   levels:
   - 0.005
@@ -166,8 +253,11 @@ jax:
   cache_dir: ~/.cache/jlearn/jax
   preallocate: null
   x64: false
+  cpu_fusion_emitters: null
 sweep_name: scenario
 out: outputs/${experiment.name}/${sweep_name}
 progress: false
+lanes: auto
+kernel: fused
 resume: true
 lock_timeout: -1.0

@@ -2,6 +2,7 @@ experiment:
   name: drive
   seeds: 2
   seed: 0
+  first_seed: 0
   layout: chapter
   px_per_m: 200.0
   texture_seed: 0
@@ -42,6 +43,11 @@ experiment:
     normalize: true
     filter_chunk: 1
     vmap_sequential: false
+    sample_steps:
+    - 2
+    - 2
+    - 4
+    - 4
   operator:
     takeover_frac: 0.6
     correction_s: 3.0
@@ -168,6 +174,7 @@ experiment:
     look: indoor
     markers: a
     place: auto
+  laps_scale: 1.0
   start_s: 0.0
   jitter_s: 0.2
   jitter_lat: 0.02
@@ -177,6 +184,7 @@ arm:
   name: planar3
   limits: null
   wrap: all
+  tip_site: null
 method:
   name: integrated
   method: integrated
@@ -245,8 +253,11 @@ jax:
   cache_dir: ~/.cache/jlearn/jax
   preallocate: null
   x64: false
+  cpu_fusion_emitters: null
 sweep_name: scenario
 out: results/learners/drive
 progress: false
+lanes: auto
+kernel: fused
 resume: true
 lock_timeout: -1.0

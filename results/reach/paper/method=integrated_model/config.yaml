@@ -28,6 +28,7 @@ arm:
   name: planar3
   limits: null
   wrap: all
+  tip_site: null
 method:
   name: integrated_model
   method: integrated
@@ -93,13 +94,14 @@ report:
   plots: true
 jax:
   platforms: cpu
-  cache_dir: ~/.cache/jlearn/jax
+  cache_dir: /tmp/jlearn-bench-r3vsj53u/cache-0-9
   preallocate: null
   x64: false
   cpu_fusion_emitters: null
 sweep_name: paper
-out: results/reach/paper
+out: /work/wt/fused/results/reach/paper
 progress: false
 lanes: auto
+kernel: fused
 resume: true
 lock_timeout: -1.0

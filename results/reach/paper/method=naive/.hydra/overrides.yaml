@@ -1,3 +1,4 @@
 - method=naive
-- out=results/reach/paper
 - progress=False
+- out=/work/wt/fused/results/reach/paper
+- jax.cache_dir=/tmp/jlearn-bench-r3vsj53u/cache-0-9

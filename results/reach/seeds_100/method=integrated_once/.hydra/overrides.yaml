@@ -1,3 +1,4 @@
 - method=integrated_once
-- out=results/reach/seeds_100
 - progress=False
+- out=/work/wt/fused/results/reach/seeds_100
+- jax.cache_dir=/tmp/jlearn-bench-_jga1s2l/cache-0-9

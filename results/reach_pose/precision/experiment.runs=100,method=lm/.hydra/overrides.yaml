@@ -1,4 +1,5 @@
 - method=lm
-- out=results/reach_pose/precision
-- progress=False
 - experiment.runs=100
+- progress=False
+- out=/work/wt/fused/results/reach_pose/precision
+- jax.cache_dir=/tmp/jlearn-bench-eom6u7rz/cache-0-9

@@ -4,26 +4,15 @@ experiment:
   seed: 0
   first_run: 0
   precision: float64
-  rot_scale: 0.5
-  tol: 0.025
+  rot_scale: null
+  tol: null
   tol_angle: 0.05
   max_moves: 100
   cutoff: 0.001
   n_init: 30
-  init_center:
-  - 0.0
-  - 0.7
-  - 0.0
-  - 1.3
-  - 0.0
-  - 1.0
-  - 0.0
+  init_center: null
   init_halfwidth: 0.1
-  cluster_angles:
-  - -90.0
-  - -35.0
-  - 35.0
-  - 90.0
+  cluster_angles: null
   cluster_jitter: 0.25
   cluster_halfwidth: 0.1
   n_per_cluster: 15
@@ -33,11 +22,12 @@ experiment:
   change: none
   change_value: 0.15
   oracle_iterations: 100
-  oracle_damping: 0.05
+  oracle_damping: null
 arm:
   name: kuka_lwr
   limits: null
   wrap: all
+  tip_site: null
 method:
   name: naive
   method: naive
@@ -88,10 +78,7 @@ mlp:
   radius: 0.05
   seed: 0
 noise:
-  levels:
-  - 0.0007
-  - 0.004
-  - 0.008
+  levels: null
   labels:
   - low
   - medium
@@ -103,13 +90,14 @@ report:
   plots: true
 jax:
   platforms: cpu
-  cache_dir: ~/.cache/jlearn/jax
+  cache_dir: /tmp/jlearn-bench-eom6u7rz/cache-0-9
   preallocate: null
   x64: false
   cpu_fusion_emitters: null
 sweep_name: pose_precision
-out: results/reach_pose/precision
+out: /work/wt/fused/results/reach_pose/precision
 progress: false
 lanes: auto
+kernel: fused
 resume: true
 lock_timeout: -1.0

@@ -1,4 +1,5 @@
 - method=lm
-- out=results/reach_pose/recalibration
-- progress=False
 - experiment.runs=100
+- progress=False
+- out=/work/wt/fused/results/reach_pose/recalibration
+- jax.cache_dir=/tmp/jlearn-bench-2ixymjxf/cache-0-9

@@ -1,4 +1,5 @@
 - method=naive
-- out=results/reach_pose/singular
-- progress=False
 - experiment.runs=100
+- progress=False
+- out=/work/wt/fused/results/reach_pose/singular
+- jax.cache_dir=/tmp/jlearn-bench-mmkog41k/cache-0-9

@@ -28,6 +28,7 @@ arm:
   name: planar3
   limits: null
   wrap: all
+  tip_site: null
 method:
   name: naive
   method: naive
@@ -101,5 +102,6 @@ sweep_name: ablation_wrap
 out: results/reach/ablation_wrap
 progress: false
 lanes: auto
+kernel: fused
 resume: true
 lock_timeout: -1.0

@@ -26,20 +26,34 @@ hydra:
       \ of\nOfjall & Felsberg 2015, reproduced and extended).\n\nWhat `jlearn` with\
       \ no arguments does: the chapter's reaching sweep (section 4.1),\nmethods lm,\
       \ naive, integrated, integrated_once and integrated_model, each a job of\n3\
-      \ noise levels x 10 runs x 200 targets (vmapped, one compile per method), then\
-      \ a\nreport (tables, tests, figures) of exactly that sweep's jobs.\n\nWhere\
-      \ outputs go: `out` (default outputs/<experiment>/<sweep_name>/, git-ignored);\n\
-      each job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;\n\
+      \ noise levels x 10 runs x 200 targets batched in one compiled program (see\
+      \ Lanes),\nthen a report (tables, tests, figures) of exactly that sweep's jobs.\
+      \ On a CPU the\nfour learning methods share one program, and compiled programs\
+      \ are kept beside the\ncompilation cache (jax.cache_dir), so that a later run\
+      \ loads them.\n\nWhere outputs go: `out` (default outputs/<experiment>/<sweep_name>/,\
+      \ git-ignored);\neach job in a folder named by its overrides (e.g. experiment.tol=0.1,method=naive;\n\
       `default` when it has none), the report in <out>/report/. `out=DIR` writes\n\
       elsewhere (the committed references: the commands in results/*/README.md).\n\
-      \nLanes: inside a job the runs x noise levels advance in lockstep (lanes=vmap)\
-      \ or each\nin its own loop (lanes=loop); lanes=auto (default) loops for the\
-      \ learning methods on\na CPU and runs lockstep elsewhere (jlearn.lanes).\n\n\
-      Resume: rerun the same command and jobs whose results pass their checks (same\n\
-      config and code, shapes, value sanity) are skipped; a failing file is redone\
-      \ and\nthe log says why (resume=false redoes all). A job folder is locked while\
-      \ a process\nwrites it; another process waits (lock_timeout=S: gives up after\
-      \ S seconds).\n\nConfig groups (choose with GROUP=OPTION, set values with GROUP.KEY=VALUE):\n\
+      \nNamed sweeps: `jlearn -cn NAME` runs the sweep NAME from any folder (e.g.\
+      \ seeds_100,\nlearners_reach, ablation_wrap, pose_precision; sweeps/README.md\
+      \ lists every one, and\nan installed package holds it in its sweeps folder);\
+      \ in a checkout `-cd sweeps -cn\nNAME` is the same. `-cd DIR -cn NAME` runs\
+      \ DIR/NAME.yaml, a sweep of your own\n(`defaults: [config, _self_]` extends\
+      \ this config, as the named sweeps do).\n\nLanes: inside a job the runs x noise\
+      \ levels advance in lockstep (lanes=vmap) or each\nin its own loop (lanes=loop);\
+      \ lanes=auto (default) loops for the learning methods on\na CPU, the loops split\
+      \ over its cores (one host thread each), and runs lockstep\nelsewhere (jlearn.runner.lanes).\n\
+      \nKernel: the LWPR learner learns, predicts and differentiates through the fused\n\
+      per-sample kernel (kernel=fused, default: C++ on a CPU, Pallas on a GPU, lwpr's\
+      \ XLA\npath where neither builds) or lwpr's XLA path (kernel=xla); the numbers\
+      \ agree up to\nrounding, which a closed loop can amplify, so kernel is part\
+      \ of a job's identity.\n\nProgress bars (jobs, targets) are drawn where stderr\
+      \ is a terminal, unless\nprogress=false; a redirected log gets none.\n\nResume:\
+      \ rerun the same command and jobs whose results pass their checks (same\nconfig\
+      \ and code, shapes, value sanity) are skipped; a failing file is redone and\n\
+      the log says why (resume=false redoes all). A job folder is locked while a process\n\
+      writes it; another process waits (lock_timeout=S: gives up after S seconds).\n\
+      \nConfig groups (choose with GROUP=OPTION, set values with GROUP.KEY=VALUE):\n\
       \  experiment     reach (default) | reach_pose (7-DoF arm, 6-DoF poses) | drive\
       \ (PCA 32) | drive_chapter (PCA 256) | drive_fast (= drive)\n  method      \
       \   lm | naive | integrated | integrated_once | integrated_model | integrated_broyden\
@@ -53,16 +67,18 @@ hydra:
       \         (e.g. mlp.hidden=[64,64], mlp.steps_per_sample=4, mlp.window=1024)\n\
       \  hydra/launcher basic | joblib | local_processes | submitit_local | submitit_slurm\
       \ | slurm_gpu | ray\n\nExamples:\n  jlearn                                 \
-      \        the chapter's sweep\n  jlearn -cd sweeps -cn seeds_100            \
+      \        the chapter's sweep\n  jlearn -cn seeds_100                       \
       \    a named sweep (sweeps/README.md)\n  jlearn method=naive experiment.runs=5\
       \ hydra.mode=RUN   one job\n  jlearn learner=mlp                           \
       \  the chapter's sweep with the online MLP\n  jlearn experiment.precision=float32\
       \ arm.wrap=first      other settings\n  jlearn experiment=drive            \
       \            the driving scenario\n  jlearn experiment=drive world=random experiment.seeds=4\
-      \   driving over randomised worlds\n  jlearn experiment=reach_pose arm=kuka_lwr\
-      \      6-DoF pose reaching with the 7-DoF arm\n  jlearn-report outputs/reach/paper\
-      \              rebuild a report\n\nThe composed config (every value; `--cfg\
-      \ job` prints it alone):\n\n$CONFIG"
+      \   driving over randomised worlds\n  jlearn experiment=drive experiment.laps_scale=0.5\
+      \   a quick look: every driving phase half as long\n  jlearn -cn drive_seeds_100\
+      \                     the 100-world driving study in 5 seed blocks, one report\n\
+      \  jlearn experiment=reach_pose arm=kuka_lwr      6-DoF pose reaching with the\
+      \ 7-DoF arm\n  jlearn-report outputs/reach/paper              rebuild a report\n\
+      \nThe composed config (every value; `--cfg job` prints it alone):\n\n$CONFIG"
   hydra_help:
     template: 'Hydra (${hydra.runtime.version})
 
@@ -115,15 +131,10 @@ hydra:
         class: logging.StreamHandler
         formatter: simple
         stream: ext://sys.stdout
-      file:
-        class: logging.FileHandler
-        formatter: simple
-        filename: ${hydra.runtime.output_dir}/${hydra.job.name}.log
     root:
       level: INFO
       handlers:
       - console
-      - file
     disable_existing_loggers: false
   env: {}
   mode: MULTIRUN
@@ -140,7 +151,7 @@ hydra:
     - out=results/reach/ablation_wrap
     - progress=False
   job:
-    name: app
+    name: cli
     chdir: null
     override_dirname: arm.wrap=first,method=integrated
     id: '2'
@@ -171,21 +182,21 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /work/wt/fix34
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/configs
+    - path: /work/wt/fix34/configs
       schema: file
       provider: main
-    - path: /work/main/sweeps
+    - path: /work/wt/fix34/sweeps
       schema: file
       provider: command-line
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/reach/ablation_wrap/arm.wrap=first,method=integrated
+    output_dir: /work/wt/fix34/results/reach/ablation_wrap/arm.wrap=first,method=integrated
     choices:
       experiment: reach
       mlp: reach_schema
@@ -196,7 +207,7 @@ hydra:
       arm: planar3
       hydra/env: default
       hydra/callbacks: null
-      hydra/job_logging: default
+      hydra/job_logging: stdout
       hydra/hydra_logging: default
       hydra/hydra_help: default
       hydra/help: default

@@ -43,13 +43,14 @@ def _entry(task, name, entry, fused=False):
 
 
 def _check_close(got: dict, want: dict):
-    """Movements, reached flags, counts and targets bit for bit; the measured errors up to
-    the fused kernel's rounding (float64: about 1e-11 relative in these runs, the model-only
-    Jacobian, which feeds the learnt model's rounding back into every trial, about 1e-4)."""
+    """Movements, reached flags, counts and targets bit for bit; the measured errors and
+    final configurations up to the fused kernel's rounding (float64: about 1e-11 relative in
+    these runs; the model-only Jacobian, which feeds the learnt model's rounding back into
+    every trial, about 1e-4)."""
     for k, v in got.items():
         w = want[k]
         assert v.shape == w.shape and v.dtype == w.dtype, k
-        if k.endswith("error"):
+        if v.dtype.kind == "f" and not k.endswith("targets"):
             np.testing.assert_allclose(v, w, rtol=1e-3, atol=1e-4, err_msg=k)
         else:
             np.testing.assert_array_equal(v, w, err_msg=k)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import pdist
 
+from jlearn.learners.lwpr import fused
 from jlearn.protocols import drive as scenario
 from jlearn.protocols.drive import DriveConfig, Phase
 from jlearn.report.drive import metrics
@@ -350,8 +351,9 @@ def test_fused_run_agrees_with_the_xla_run(small_run):
         res = scenario.run_scenario(SMALL, key=jax.random.PRNGKey(1))
     lc = res["learner_cfg"]
     assert lc.execution == scenario.LWPR_EXECUTION
-    if jax.default_backend() == "cpu" and scenario._fused.unavailable(lc.config) is None:
-        assert isinstance(res["learner_state"], scenario._fused.KState)
+    if jax.default_backend() == "cpu" and fused.unavailable(lc.config) is None:
+        assert isinstance(res["learner_state"], fused.KState) and res["lwpr_path"] == "fused"
+    assert small_run["lwpr_path"] == "xla"
     for ph in ("demo", "alone"):
         got, want = res["phases"][ph], small_run["phases"][ph]
         assert abs(metrics.release_index(got["released"][0]) -

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from jlearn.learners import learner, mlp
+from jlearn.learners import learner, lwpr, mlp
 from jlearn.protocols import drive as scenario
 from jlearn.protocols.drive import DriveConfig, Phase
 from jlearn.report.drive import metrics
@@ -134,7 +134,7 @@ def test_mlp_config_is_sized_and_scaled_from_the_data():
     assert ll.cutoff == DriveConfig().pred_cutoff
 
 
-def test_lwpr_execution_fused_where_the_kernel_takes_the_model():
+def test_lwpr_execution_fused_where_the_kernel_takes_the_model(capsys):
     """The driving LWPR learns through the fused kernel (PCA 32 on a CPU), through lwpr's
     XLA path with fused=False, and where the backend's kernel does not take the model
     (the chapter's 256 inputs)."""
@@ -146,7 +146,12 @@ def test_lwpr_execution_fused_where_the_kernel_takes_the_model():
     assert scenario.learner_config(d, lcfg, fused=False).execution == scenario.XLA_EXECUTION
     c = DriveConfig.chapter()
     wide = scenario.learner_config(c, dataclasses.replace(c.lwpr, norm_in=3.0, init_D=400.0))
-    assert wide.execution == scenario.XLA_EXECUTION
+    learner._say.cache_clear()
+    capsys.readouterr()
+    state = learner.init(wide, jax.random.PRNGKey(0))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert isinstance(state, lwpr.LWPRState)  # lwpr's XLA path
+    assert len(err) == 1 and "XLA path" in err[0] and "n_in=256" in err[0], err
     with pytest.raises(ValueError, match="fused"):
         scenario.learner_config(d, lcfg, fused=1)
     with pytest.raises(ValueError, match="fused"):

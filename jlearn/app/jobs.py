@@ -338,6 +338,7 @@ def run_drive(cfg: DictConfig, out_dir: str) -> Dict[str, Any]:
         "frames": res["frames"], "config": _asdict(dcfg), "lwpr_config": _asdict(res["lwpr_cfg"]), "info": res["info"],
         "learner_config": _asdict(res["learner_cfg"]), "seed_ids": res["seed_ids"],
         "world_facts": res["world_facts"], "kernel": cfg.kernel,
+        "lwpr_path": res.get("lwpr_path"),  # what LWPR ran through (xla where no kernel takes it)
         "timing": res["timing"], "lane_widths": res["lane_widths"], "elapsed_s": elapsed,
         "jax_version": jax.__version__, "backend": jax.default_backend(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),

@@ -162,7 +162,8 @@ GIST_STEPS = (2, 2, 4, 4)
 
 # The LWPR learner's execution: the fused per-sample kernel (`lwpr.fused`), equal to lwpr's
 # XLA path up to rounding, where it takes the model (`fused.too_wide`: on a CPU the C++
-# kernel, up to 64 PCA inputs; not the chapter's 256, where its update is the slower). On one
+# kernel, up to 64 PCA inputs; not the chapter's 256, where its update is the slower; where
+# it does not, the learner runs lwpr's XLA path and says why in one line). On one
 # core (benchmarks/drive_frame.py, PCA 32, 200 slots, float32) it predicts in 0.012 ms and
 # learns in 0.032 ms against 0.108 and 0.207 ms for XLA_EXECUTION, a manual frame 0.84 ms of
 # CPU against 1.12. XLA_EXECUTION: lwpr's XLA path (`learner_config(..., fused=False)`),
@@ -786,15 +787,15 @@ def run_phase(cfg, lc, world, per, carry, ph: Phase, batched, log=None, n=None,
 def learner_config(cfg: DriveConfig, lcfg: lwpr.LWPRConfig, fused: bool = True):
     """The learner of the scenario (cfg.learner) with its data-set scales: LWPR's
     fitted LWPRConfig with the prediction cutoff (fused: through the fused kernel,
-    LWPR_EXECUTION, where the backend's kernel takes the model; else lwpr's XLA path,
-    XLA_EXECUTION), or the network with LWPR's norm_in and radius = 1 / sqrt(init_D)
+    LWPR_EXECUTION, which the learner itself replaces by lwpr's XLA path, with one line
+    saying why, where the backend's kernel does not take the model, e.g. the chapter's 256
+    inputs; else lwpr's XLA path, XLA_EXECUTION), or the network with LWPR's norm_in and radius = 1 / sqrt(init_D)
     (`drive_mlp`)."""
     if not isinstance(fused, bool):
         raise ValueError(f"learner_config: fused={fused!r} must be a bool")
     if cfg.learner == "lwpr":
-        kernel = fused and _fused.too_wide(lcfg) is None
         return _learner.LWPRLearner(lcfg, cutoff=cfg.pred_cutoff,
-                                    execution=LWPR_EXECUTION if kernel else XLA_EXECUTION)
+                                    execution=LWPR_EXECUTION if fused else XLA_EXECUTION)
     return dataclasses.replace(cfg.mlp, norm_in=float(lcfg.norm_in),
                                radius=1.0 / math.sqrt(float(lcfg.init_D)))
 
@@ -827,7 +828,8 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
     (seeds, T) per field}, 'starts' {name: Carry at the phase's first frame},
     'lwpr_cfg' (the fitted LWPRConfig), 'learner_cfg', 'learner_state' (at the
     end), 'perception', 'worlds', 'seed_ids', 'world_facts' (world="random":
-    one dict per seed; else None), 'info' (PCA facts), 'timing'."""
+    one dict per seed; else None), 'info' (PCA facts), 'timing', 'lwpr_path' (what LWPR
+    ran through: "fused", "xla" where the kernel does not take the model; None: the MLP)."""
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"run_scenario: seeds must be an int >= 1, got {seeds!r}")
     if isinstance(first_seed, bool) or not isinstance(first_seed, int) or first_seed < 0:
@@ -898,9 +900,11 @@ def run_scenario(cfg: DriveConfig, key=None, seeds: int = 1, log=None, first_see
             f"model size {rec['n_rfs'][:, -1].tolist()}")
         prev = ph
     timing["total"] = time.time() - t_start
+    path = None if cfg.learner != "lwpr" else (
+        "fused" if isinstance(ls, _fused.KState) else "xla")
     return dict(phases=out, lwpr_cfg=lcfg, learner_cfg=lc, info=info, timing=timing,
                 worlds=worlds, learner_state=ls, perception=per, starts=starts,
-                seed_ids=seed_ids, world_facts=facts)
+                seed_ids=seed_ids, world_facts=facts, lwpr_path=path)
 
 
 # --------------------------------------------------------------------------
@@ -964,7 +968,7 @@ def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
 
     'records' {phase: {field: (seeds, T)}}, 'rows' (per phase and seed), 'mean_rows'
     (per phase, over seeds), 'claims' (`metrics.claims`), 'lane_widths', 'lwpr_cfg',
-    'learner_cfg', 'seed_ids', 'world_facts', 'info' (PCA facts), 'timing',
+    'learner_cfg', 'seed_ids', 'world_facts', 'info' (PCA facts), 'timing', 'lwpr_path',
     'frames' {phase: T}.
     """
     res = run_scenario(cfg, key=key, seeds=seeds, log=log, first_seed=first_seed, lanes=lanes,
@@ -975,4 +979,5 @@ def run_experiment(cfg: DriveConfig, seeds: int = 1, key=None, log=print,
                 claims=metrics.claims(rows), lane_widths=widths, lwpr_cfg=res["lwpr_cfg"],
                 learner_cfg=res["learner_cfg"], info=res["info"], timing=res["timing"],
                 seeds=seeds, seed_ids=res["seed_ids"], world_facts=res["world_facts"],
+                lwpr_path=res["lwpr_path"],
                 frames={ph: int(rec["mode"].shape[1]) for ph, rec in res["phases"].items()})

@@ -155,7 +155,6 @@ class Batch:
     def __init__(self, protocol, keys, sigmas, shard="auto", devices=None, lanes: str = "auto",
                  parts: int | None = None, fused: bool = True):
         lanes_lib.check(lanes)
-        execution("loop", fused)  # checks fused before anything compiles
         check_sigma(sigmas)
         with protocol.scope():
             keys, sigmas, self.R = place(keys, sigmas, shard, devices)

@@ -675,12 +675,19 @@ def update(cfg: LWPRConfig, state: KState, x, y, *, block: int = 32, slots: int 
     return KState(fl[0], act[0], ints[0], counts[0], config=state.config), y_pred[0]
 
 
-def _query(kind: str, cfg: LWPRConfig, state: KState, x, cutoff):
+def _check_query(kind: str, cfg: LWPRConfig, state: KState, x) -> None:
+    """The checks of a query at x on a KState (fused.<kind>), before anything compiles."""
     from jlearn.learners import lwpr
 
     lwpr._check_cfg(f"fused.{kind}", cfg)
     _check_kstate(kind, cfg, state)
     lwpr._check_shape(f"fused.{kind}", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
+
+
+def _query(kind: str, cfg: LWPRConfig, state: KState, x, cutoff):
+    from jlearn.learners import lwpr
+
+    _check_query(kind, cfg, state, x)
     lwpr._check_cutoff(f"fused.{kind}", cutoff)
     if jax.default_backend() == "cpu" and too_wide(cfg, "cpu") is None:
         from jlearn.learners.lwpr import fused_cpu
@@ -721,29 +728,27 @@ def _included(state: KState, trusted_only):
     return jnp.where(trusted_only, act & state.ints[..., 0].astype(bool), act)
 
 
+def _activation_args(kind: str, cfg: LWPRConfig, state: KState, x, trusted_only):
+    """(q (n_out, max_rfs) at x, the slots included) for fused.<kind>, checked."""
+    from jlearn.learners import lwpr
+
+    _check_query(kind, cfg, state, x)
+    lwpr._check_flag(f"fused.{kind}", "trusted_only", trusted_only)
+    return _q_rows(cfg, state, x), _included(state, trusted_only)
+
+
 def activations(cfg: LWPRConfig, state: KState, x, trusted_only=False):
     """`lwpr.activations` on a KState: w (n_out, max_rfs) at x, 0 for inactive slots (and
     untrustworthy RFs if trusted_only); the same arithmetic on the rows' c and D."""
-    from jlearn.learners import lwpr
-
-    lwpr._check_cfg("fused.activations", cfg)
-    _check_kstate("activations", cfg, state)
-    lwpr._check_shape("fused.activations", "x", x, (cfg.n_in,), f"one input of n_in={cfg.n_in}")
-    return jnp.where(_included(state, trusted_only), rule.kernel(cfg, _q_rows(cfg, state, x)),
-                     0.0)
+    q, inc = _activation_args("activations", cfg, state, x, trusted_only)
+    return jnp.where(inc, rule.kernel(cfg, q), 0.0)
 
 
 def log_activations(cfg: LWPRConfig, state: KState, x, trusted_only=False):
     """`lwpr.log_activations` on a KState: log w (n_out, max_rfs) from q, -inf where
     excluded; differentiable in x (an ascent in input space climbs it)."""
-    from jlearn.learners import lwpr
-
-    lwpr._check_cfg("fused.log_activations", cfg)
-    _check_kstate("log_activations", cfg, state)
-    lwpr._check_shape("fused.log_activations", "x", x, (cfg.n_in,),
-                      f"one input of n_in={cfg.n_in}")
-    return jnp.where(_included(state, trusted_only),
-                     rule.log_kernel(cfg, _q_rows(cfg, state, x)), -jnp.inf)
+    q, inc = _activation_args("log_activations", cfg, state, x, trusted_only)
+    return jnp.where(inc, rule.log_kernel(cfg, q), -jnp.inf)
 
 
 def unavailable(cfg: LWPRConfig) -> str | None:
